@@ -1,0 +1,235 @@
+"""Assembly of the condensed network and its nonlinear static solve (Newton with line search).
+
+Kinematics: each half-segment's linear condensed stiffness acts on its end displacements and
+rotations, except that the chord stretch is exact: the axial part of the relative end
+displacement is replaced by ``|chord + du| - |chord|``. That is the geometric nonlinearity that
+stiffens a loaded beam whose ends are held (membrane tension), with small-rotation (von Karman
+order) bending. Loads are the Lorentz forces on the fine serpentine in its reference position,
+linear in the beam currents, plus gravity. The equilibrium is the unique stationary point of the
+total potential energy near the start, found by Newton's method with an exact tangent: it does not
+depend on a time step or on the starting state (from flat or warm).
+
+Node crossings: rows and columns are continuous through a node; at the crossing they share the
+position (``pin``, as the MuJoCo reference ties them with connect constraints) or position and
+rotation (``rigid``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from control.errors import ConfigError, DeviceError
+from twin.actuation.field import FieldSpec
+from twin.samples import Sample
+from twin.statics.superelement import Half, build_halves
+
+
+@dataclass(frozen=True)
+class Reduced:
+    """The assembled condensed model of one (possibly perturbed) sample under one field."""
+
+    sample: Sample
+    halves: tuple[Half, ...]
+    dof: NDArray[np.int64]  # (H, 12) global dof per element dof, -1 = clamped
+    n_dof: int
+    node_dof: NDArray[np.int64]  # (K, 3) translation dofs of the nodes
+    k: NDArray[np.float64] = field(repr=False)  # (H, 12, 12)
+    chord: NDArray[np.float64] = field(repr=False)  # (H, 3)
+    load_ma: NDArray[np.float64] = field(repr=False)  # (H, 12)
+    load_c: NDArray[np.float64] = field(repr=False)  # (H, 12)
+    beam_of: NDArray[np.int64] = field(repr=False)  # (H,)
+    mass: sp.csr_matrix = field(repr=False)
+
+
+def build_reduced(
+    sample: Sample,
+    field_spec: FieldSpec,
+    *,
+    cut: tuple[str, ...] = (),
+    point_masses: tuple[tuple[str, float, float], ...] = (),
+    node_joint: str = "pin",
+    ds_mm: float = 0.05,
+    gravity: bool = True,
+) -> Reduced:
+    """Condense and assemble. ``point_masses``: (beam name, arc fraction, mass mg)."""
+    if node_joint not in ("pin", "rigid"):
+        raise ConfigError(f"sim.node_joint must be 'pin' or 'rigid', got {node_joint!r}")
+    names = [b.name for b in sample.beams]
+    pm = []
+    for beam, frac, mass in point_masses:
+        if beam not in names:
+            raise ConfigError(f"mass: no beam named '{beam}' in sample {sample.name}")
+        pm.append((names.index(beam), float(frac), float(mass)))
+    pairs = build_halves(sample, field_spec, ds_mm, tuple(pm), gravity)
+    counter = [0]
+
+    def new(n: int) -> list[int]:
+        out = list(range(counter[0], counter[0] + n))
+        counter[0] += n
+        return out
+
+    node_t = {name: new(3) for name in sample.node_names}
+    node_r: dict[tuple[str, str], list[int]] = {}
+    for name in sample.node_names:
+        if node_joint == "rigid":
+            shared = new(3)
+            node_r[(name, "row")] = node_r[(name, "col")] = shared
+        else:
+            node_r[(name, "row")] = new(3)
+            if sample.sample.column_beams:
+                node_r[(name, "col")] = new(3)
+
+    def point_dofs(name: str, axis: str) -> list[int]:
+        if name in node_t:
+            return node_t[name] + node_r[(name, axis)]
+        return [-1] * 6
+
+    halves: list[Half] = []
+    dofs: list[list[int]] = []
+    for beam, (ha, hb) in zip(sample.beams, pairs, strict=True):
+        mid_a = new(6)
+        mid_b = new(6) if beam.name in cut else mid_a
+        halves += [ha, hb]
+        dofs += [point_dofs(beam.start, beam.axis) + mid_a, mid_b + point_dofs(beam.end, beam.axis)]
+    dof = np.array(dofs, dtype=np.int64)
+    beam_of = np.array([h.beam for h in halves], dtype=np.int64)
+    n_dof = counter[0]
+    mass = _assemble_matrix(dof, np.stack([h.mass for h in halves]), n_dof)
+    red = Reduced(
+        sample, tuple(halves), dof, n_dof, np.array([node_t[n] for n in sample.node_names]),
+        np.stack([h.k for h in halves]), np.stack([h.chord for h in halves]),
+        np.stack([h.load_per_ma for h in halves]), np.stack([h.load_const for h in halves]), beam_of, mass,
+    )
+    return red
+
+
+def _assemble_matrix(dof: NDArray[np.int64], blocks: NDArray[np.float64], n: int) -> sp.csr_matrix:
+    rows = np.repeat(dof[:, :, None], 12, axis=2)
+    cols = np.repeat(dof[:, None, :], 12, axis=1)
+    ok = (rows >= 0) & (cols >= 0)
+    return sp.csr_matrix((blocks[ok], (rows[ok], cols[ok])), shape=(n, n))
+
+
+def _element_terms(
+    red: Reduced, q: NDArray[np.float64], f_e: NDArray[np.float64], want_hessian: bool
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
+    """Energy (H,), gradient (H, 12) and optionally Hessian (H, 12, 12) of every element."""
+    du = q[:, 6:9] - q[:, 0:3]
+    l0 = np.linalg.norm(red.chord, axis=1)
+    e1 = red.chord / l0[:, None]
+    c = red.chord + du
+    lc = np.linalg.norm(c, axis=1)
+    nvec = c / lc[:, None]
+    corr = (lc - l0) - np.einsum("hi,hi->h", e1, du)
+    qt = q.copy()
+    qt[:, 6:9] += e1 * corr[:, None]
+    p = np.einsum("hij,hj->hi", red.k, qt)
+    energy = 0.5 * np.einsum("hi,hi->h", qt, p) - np.einsum("hi,hi->h", f_e, q)
+    cvec = np.zeros_like(q)
+    cvec[:, 0:3] = -(nvec - e1)
+    cvec[:, 6:9] = nvec - e1
+    avec = np.zeros_like(q)
+    avec[:, 6:9] = e1
+    axial = np.einsum("hi,hi->h", avec, p)
+    grad = p + cvec * axial[:, None] - f_e
+    if not want_hessian:
+        return energy, grad, None
+    ka = np.einsum("hij,hj->hi", red.k, avec)
+    aka = np.einsum("hi,hi->h", avec, ka)
+    hess = (
+        red.k
+        + cvec[:, :, None] * ka[:, None, :]
+        + ka[:, :, None] * cvec[:, None, :]
+        + aka[:, None, None] * cvec[:, :, None] * cvec[:, None, :]
+    )
+    g = (np.eye(3)[None] - nvec[:, :, None] * nvec[:, None, :]) / lc[:, None, None] * axial[:, None, None]
+    hess[:, 0:3, 0:3] += g
+    hess[:, 6:9, 6:9] += g
+    hess[:, 0:3, 6:9] -= g
+    hess[:, 6:9, 0:3] -= g
+    return energy, grad, hess
+
+
+@dataclass(frozen=True)
+class StaticResult:
+    """Equilibrium: global dofs ``q`` (mm / rad), Newton ``iterations``, final step and residual."""
+
+    q: NDArray[np.float64]
+    iterations: int
+    step_mm: float
+    residual_mn: float
+
+
+def element_loads(red: Reduced, beam_current_ma: NDArray[np.float64]) -> NDArray[np.float64]:
+    return red.load_ma * beam_current_ma[red.beam_of][:, None] + red.load_c
+
+
+def solve_static(
+    red: Reduced,
+    beam_current_ma: NDArray[np.float64],
+    q0: NDArray[np.float64] | None = None,
+    *,
+    tol_mm: float = 1e-7,
+    max_iter: int = 60,
+) -> StaticResult:
+    """Equilibrium under the given beam currents (mA, ``sample.beams`` order).
+
+    Stops when the largest Newton update of any translation is below ``tol_mm`` (default 0.1 nm:
+    the answer is then converged to well below the cameras' resolution, and the same from any
+    start).
+    """
+    f_e = element_loads(red, np.asarray(beam_current_ma, dtype=float))
+    q = np.zeros(red.n_dof) if q0 is None else np.array(q0, dtype=float)
+    idx = red.dof
+    ok = idx >= 0
+    rows = np.repeat(idx[:, :, None], 12, axis=2)
+    cols = np.repeat(idx[:, None, :], 12, axis=1)
+    okm = (rows >= 0) & (cols >= 0)
+    r_idx, c_idx = rows[okm], cols[okm]
+
+    def gather(qg: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = np.zeros(idx.shape)
+        out[ok] = qg[idx[ok]]
+        return out
+
+    def total(qg: NDArray[np.float64]) -> float:
+        e, _, _ = _element_terms(red, gather(qg), f_e, False)
+        return float(e.sum())
+
+    step = np.inf
+    res = np.inf
+    for it in range(1, max_iter + 1):
+        energy_e, grad_e, hess_e = _element_terms(red, gather(q), f_e, True)
+        assert hess_e is not None
+        grad = np.bincount(idx[ok], weights=grad_e[ok], minlength=red.n_dof)
+        res = float(np.abs(grad).max())
+        hmat = sp.csc_matrix((hess_e[okm], (r_idx, c_idx)), shape=(red.n_dof, red.n_dof))
+        try:
+            dq = -spla.spsolve(hmat, grad)
+        except RuntimeError as exc:  # singular tangent
+            raise DeviceError(f"static solve: singular tangent ({exc})") from None
+        if not np.all(np.isfinite(dq)):
+            # indefinite/singular tangent (buckling): fall back to a damped step
+            hmat = hmat + sp.identity(red.n_dof, format="csc") * float(np.abs(hmat.diagonal()).max()) * 1e-6
+            dq = -spla.spsolve(hmat, grad)
+        e0 = float(energy_e.sum())
+        alpha = 1.0
+        slope = float(grad @ dq)
+        big = float(np.abs(dq).max()) > 1e-3  # line search only far from the solution
+        for _ in range(20 if big else 0):
+            if total(q + alpha * dq) <= e0 + 1e-4 * alpha * min(slope, 0.0) + 1e-18 * abs(e0):
+                break
+            alpha *= 0.5
+        q = q + alpha * dq
+        step = float(np.abs(alpha * dq[red.node_dof.ravel()]).max()) if red.node_dof.size else 0.0
+        step = max(step, float(np.abs(alpha * dq).max()) if alpha < 1 else step)
+        if step < tol_mm and alpha == 1.0:
+            return StaticResult(q, it, step, res)
+    raise DeviceError(
+        f"static solve did not converge in {max_iter} Newton iterations (last step {step:.3g} mm)"
+    )
