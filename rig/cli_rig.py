@@ -1,9 +1,111 @@
-"""Subcommands of this package (filled in by its issue)."""
+"""``metatwin rig ...``: serve (on the Pi), status (monitor a server), calibration, bench.
+
+- ``metatwin rig serve --bind HOST:PORT [--watchdog-ms N] [--emulate] [--sample S]``
+- ``metatwin rig status --rig HOST:PORT [--sample S] [--json]``: a monitor's read-back
+- ``metatwin rig calibration [FILE] [--sample S] [--json]``: check a calibration file
+- ``metatwin rig bench [--json] [--n N]``: loopback round trip and HIL overhead
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add this package's subcommands to the ``metatwin`` parser."""
+    from rig import server
+
+    rig = sub.add_parser("rig", help="the real rig: Pi server, link status, calibration, benchmark")
+    rsub = rig.add_subparsers(dest="rig_command", required=True, parser_class=type(rig))
+
+    serve = rsub.add_parser("serve", help="run the rig server (on the Raspberry Pi, or --emulate)")
+    server.add_arguments(serve)
+    serve.set_defaults(func=_serve)
+
+    status = rsub.add_parser("status", help="read the state of a running rig server (as a monitor)")
+    status.add_argument("--rig", required=True, metavar="HOST:PORT", help="address of the rig server")
+    status.add_argument("--sample", default="4x4", help="sample preset the server drives (default 4x4)")
+    status.add_argument("--json", action="store_true", help="print the status message as JSON")
+    status.set_defaults(func=_status)
+
+    cal = rsub.add_parser("calibration", help="check a rig calibration file and print its mapping")
+    cal.add_argument("file", nargs="?", default=None, help="calibration TOML (default: the shipped one)")
+    cal.add_argument("--sample", default="4x4", help="sample preset (port count; default 4x4)")
+    cal.add_argument("--json", action="store_true", help="print as JSON")
+    cal.set_defaults(func=_calibration)
+
+    bench = rsub.add_parser("bench", help="loopback round-trip time and HIL overhead")
+    bench.add_argument("--json", action="store_true", help="print the result as JSON")
+    bench.add_argument("--n", type=int, default=500, help="commands per measurement (default 500)")
+    bench.add_argument("--sample", default="4x4", help="sample preset (default 4x4)")
+    bench.set_defaults(func=_bench)
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from rig import server
+
+    return server.run(args)
+
+
+def _status(args: argparse.Namespace) -> int:
+    from control.backend import Limits
+    from rig.client import RigClient
+    from rig.protocol import parse_host_port
+    from twin.actuation.network import build_network
+    from twin.samples import get_sample
+
+    host, port = parse_host_port(args.rig)
+    matrix = build_network(get_sample(args.sample)).current_matrix
+    with RigClient(host, port, matrix, Limits(), role="monitor") as client:
+        st = client.status()
+        welcome = client.welcome
+    if args.json:
+        print(json.dumps({"welcome": welcome, "status": st}))
+        return 0
+    n = welcome["n_ports"]
+    names = welcome["port_names"]
+    print(f"rig {args.rig}: {welcome['sample']}, {n} ports, watchdog {welcome['watchdog_ms']:.0f} ms, "
+          f"{'emulated' if welcome['emulated'] else 'hardware'}; controller "
+          f"{'connected' if st['controller'] else 'none'}; {'SAFE' if st['safe'] else 'actuated'}; "
+          f"last seq {st['seq']}; watchdog trips {st['watchdog_trips']}")
+    for p in range(n):
+        print(f"  {names[p]:>4}  count {st['counts'][p]:4d}  {st['volts'][p]:.4f} V")
+    return 0
+
+
+def _calibration(args: argparse.Namespace) -> int:
+    from rig.amplifier import load_config
+    from twin.samples import get_sample
+
+    config = load_config(args.file)
+    sample = get_sample(args.sample)
+    amp = config.mapping(sample.n_ports)
+    rows = [{"port": sample.port_names[p], "channel": p,
+             "chip": f"0x{config.addresses[p // 16]:02x}", "output": p % 16,
+             "volts_min": amp.channels[p].volts_min, "volts_max": amp.channels[p].volts_max,
+             "safe_count": amp.safe_counts[p], "safe_volts": float(amp.safe_volts()[p])}
+            for p in range(sample.n_ports)]
+    if args.json:
+        print(json.dumps({"source": config.source, "frequency_hz": config.frequency_hz, "ports": rows}))
+        return 0
+    print(f"{config.source}: OK, {len(config.chips_for(sample.n_ports))} chip(s) for {sample.name}, "
+          f"{config.frequency_hz:g} Hz")
+    for r in rows:
+        print(f"  {r['port']:>4} ch {r['channel']:2d} ({r['chip']}/{r['output']:2d}) "
+              f"[{r['volts_min']:.3f}, {r['volts_max']:.3f}] V  safe count {r['safe_count']} "
+              f"-> {r['safe_volts']:.3f} V")
+    return 0
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from control.errors import ConfigError
+    from rig.bench import format_report, run_bench
+
+    if args.n < 20:
+        raise ConfigError(f"--n must be at least 20, got {args.n}")
+    result = run_bench(args.sample, n=args.n)
+    print(json.dumps(result) if args.json else format_report(result))
+    sys.stdout.flush()
+    return 0

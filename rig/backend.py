@@ -1,0 +1,145 @@
+"""The real rig as a :class:`control.backend.Backend`: the link to the Pi plus the two cameras.
+
+``apply`` checks the command (limits, beam currents, calibrated range), sends it, waits the settle
+pause (paper: 0.1 s) and returns the quantised volts the server applied. ``capture`` first asks
+the server whether it still holds that command; if the watchdog or a reconnect dropped it to the
+safe state, the same command is resent by its sequence number and the settle pause repeated, so a
+frame always shows the commanded state. ``close`` drives the safe state and releases everything.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.backend import Frame, Limits
+from control.errors import ConfigError
+from rig.cameras import CameraSpec, FolderReplay, StereoSource, open_stereo
+from rig.client import ClientOptions, RigClient
+from rig.protocol import parse_host_port
+
+DEFAULT_SETTLE_S = 0.1
+
+
+class RigBackend:
+    """``client``: a controller :class:`RigClient`; ``cameras``: any stereo source."""
+
+    def __init__(
+        self,
+        client: RigClient,
+        cameras: StereoSource,
+        *,
+        settle_s: float = DEFAULT_SETTLE_S,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not settle_s >= 0:
+            raise ConfigError(f"rig settle_s must be >= 0 s, got {settle_s!r}")
+        self.client = client
+        self.cameras = cameras
+        self.settle_s = settle_s
+        self._sleep = sleep
+        self._volts = np.asarray(client.safe().volts, dtype=float)
+        self.resends = 0
+        self._closed = False
+
+    @property
+    def n_ports(self) -> int:
+        return self.client.n_ports
+
+    @property
+    def limits(self) -> Limits:
+        return self.client.limits
+
+    def apply(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
+        ack = self.client.set_volts(volts)
+        self._sleep(self.settle_s)
+        self._volts = ack.volts
+        return ack.volts.copy()
+
+    def capture(self) -> Frame:
+        if not self.client.holding():
+            self._volts = self.client.resend().volts
+            self.resends += 1
+            self._sleep(self.settle_s)
+        shot = self.cameras.capture()
+        return Frame(shot.left, shot.right, self._volts.copy(), shot.t_left_s, shot.t_right_s)
+
+    def reset(self) -> None:
+        self._volts = self.client.safe().volts
+        self._sleep(self.settle_s)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.client.safe()
+        finally:
+            self.client.close()  # the server drives the safe state on disconnect too
+            self.cameras.close()
+
+    def __enter__(self) -> RigBackend:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def open_cameras(cameras: StereoSource | tuple[CameraSpec, CameraSpec] | str) -> StereoSource:
+    """A stereo source from a source object, a (left, right) pair of :class:`CameraSpec`, or a
+    replay folder path."""
+    if isinstance(cameras, str):
+        return FolderReplay(cameras)
+    if isinstance(cameras, tuple):
+        if len(cameras) != 2 or not all(isinstance(c, CameraSpec) for c in cameras):
+            raise ConfigError("rig cameras: expected a (left, right) pair of CameraSpec")
+        return open_stereo(cameras[0], cameras[1])
+    return cameras
+
+
+def open_rig(
+    host_port: str,
+    sample_name: str,
+    cameras: StereoSource | tuple[CameraSpec, CameraSpec] | str,
+    *,
+    limits: Limits | None = None,
+    current_matrix_ma_per_v: NDArray[np.float64] | None = None,
+    settle_s: float = DEFAULT_SETTLE_S,
+    options: ClientOptions | None = None,
+    **client_kwargs: Any,
+) -> RigBackend:
+    """Connect to a rig server and return it as a Backend.
+
+    ``host_port``: ``"HOST:PORT"`` of ``metatwin rig serve``; ``sample_name``: a preset of
+    :func:`twin.samples.get_sample` (its resistor network gives the current matrix unless
+    ``current_matrix_ma_per_v`` (B, P) is passed, e.g. for a cut beam); ``cameras``: a stereo
+    source, a ``(left, right)`` pair of :class:`~rig.cameras.CameraSpec`, or a replay folder;
+    ``limits``: default :class:`control.backend.Limits` (0-4 V, 27.5 mA); ``settle_s``: pause after
+    each command (s). The server must drive the same number of ports as the sample has.
+    """
+    host, port = parse_host_port(host_port)
+    if current_matrix_ma_per_v is None:
+        from twin.actuation.network import build_network
+        from twin.samples import get_sample
+
+        current_matrix_ma_per_v = build_network(get_sample(sample_name)).current_matrix
+    source = open_cameras(cameras)
+    try:
+        client = RigClient(host, port, current_matrix_ma_per_v, limits or Limits(),
+                           options=options or ClientOptions(), **client_kwargs)
+    except Exception:
+        source.close()
+        raise
+    try:
+        return RigBackend(client, source, settle_s=settle_s)
+    except Exception:
+        client.close()
+        source.close()
+        raise

@@ -1,0 +1,219 @@
+"""The rig's two cameras, and replay sources that stand in for them.
+
+:class:`StereoCamera` wraps two OpenCV ``VideoCapture`` objects (device index, file path or URL)
+and captures near-simultaneously: ``grab()`` both (each stamped with ``time.monotonic``), then
+``retrieve()`` both, so the two exposures are as close as the drivers allow. :class:`FolderReplay`
+replays image pairs from a folder: ``left_*.png``/``right_*.png`` pairs (sorted by name) or the
+vision convention ``DIR/left.png`` + ``DIR/right.png``. Every source returns :class:`StereoShot`
+with RGB uint8 images (OpenCV's BGR is converted here, once).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from control.errors import ConfigError, DeviceError
+
+
+@dataclass(frozen=True)
+class StereoShot:
+    """Two RGB uint8 images (H, W, 3) and their capture times (s, monotonic clock)."""
+
+    left: NDArray[np.uint8]
+    right: NDArray[np.uint8]
+    t_left_s: float
+    t_right_s: float
+
+
+class StereoSource(Protocol):
+    """Anything that yields stereo shots; closing releases the devices or files."""
+
+    def capture(self) -> StereoShot: ...
+
+    def close(self) -> None: ...
+
+
+class VideoCaptureLike(Protocol):
+    """The part of :class:`cv2.VideoCapture` used here."""
+
+    def isOpened(self) -> bool: ...  # noqa: N802 (OpenCV's name)
+
+    def grab(self) -> bool: ...
+
+    def retrieve(self) -> tuple[bool, Any]: ...
+
+    def set(self, prop: int, value: float) -> bool: ...
+
+    def release(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """One camera: ``source`` is a device index, a file path or a URL; ``width``/``height`` (px),
+    ``fps`` and ``exposure`` (driver units; ``None`` leaves the driver's automatic setting) are
+    requested from the driver."""
+
+    source: int | str
+    width: int | None = None
+    height: int | None = None
+    fps: float | None = None
+    exposure: float | None = None
+
+    def __post_init__(self) -> None:
+        for key in ("width", "height"):
+            value = getattr(self, key)
+            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value <= 0):
+                raise ConfigError(f"camera.{key} must be a positive int (px), got {value!r}")
+        if self.fps is not None and not self.fps > 0:
+            raise ConfigError(f"camera.fps must be positive, got {self.fps!r}")
+
+
+def _to_rgb(image: Any, which: str) -> NDArray[np.uint8]:
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        raise DeviceError(f"{which} camera returned no uint8 image")
+    if image.ndim == 2:
+        return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_GRAY2RGB))
+    if image.ndim == 3 and image.shape[2] == 3:
+        return np.ascontiguousarray(image[:, :, ::-1])
+    if image.ndim == 3 and image.shape[2] == 4:
+        return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGRA2RGB))
+    raise DeviceError(f"{which} camera returned an image of shape {image.shape}, expected (H, W, 3)")
+
+
+def open_capture(spec: CameraSpec, factory: Callable[[Any], VideoCaptureLike] = cv2.VideoCapture) -> VideoCaptureLike:
+    """Open one camera and request its settings; DeviceError if it does not open."""
+    cap = factory(spec.source)
+    if not cap.isOpened():
+        raise DeviceError(f"camera {spec.source!r} could not be opened")
+    if spec.width is not None:
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, float(spec.width))
+    if spec.height is not None:
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, float(spec.height))
+    if spec.fps is not None:
+        cap.set(cv2.CAP_PROP_FPS, float(spec.fps))
+    if spec.exposure is not None:
+        cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, 1.0)  # V4L2: manual exposure
+        cap.set(cv2.CAP_PROP_EXPOSURE, float(spec.exposure))
+    return cap
+
+
+class StereoCamera:
+    """Two captures used as a stereo pair; a context manager that releases both."""
+
+    def __init__(self, left: VideoCaptureLike, right: VideoCaptureLike,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._left, self._right = left, right
+        self._clock = clock
+        self._closed = False
+
+    def capture(self) -> StereoShot:
+        """Grab both, then retrieve both (near-simultaneous exposures)."""
+        if self._closed:
+            raise DeviceError("stereo camera is closed")
+        ok_l = self._left.grab()
+        t_l = self._clock()
+        ok_r = self._right.grab()
+        t_r = self._clock()
+        if not (ok_l and ok_r):
+            raise DeviceError(f"camera grab failed ({'left' if not ok_l else 'right'})")
+        got_l, img_l = self._left.retrieve()
+        got_r, img_r = self._right.retrieve()
+        if not (got_l and got_r):
+            raise DeviceError(f"camera retrieve failed ({'left' if not got_l else 'right'})")
+        return StereoShot(_to_rgb(img_l, "left"), _to_rgb(img_r, "right"), t_l, t_r)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._left.release()
+            self._right.release()
+
+    def __enter__(self) -> StereoCamera:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def open_stereo(left: CameraSpec, right: CameraSpec,
+                factory: Callable[[Any], VideoCaptureLike] = cv2.VideoCapture,
+                clock: Callable[[], float] = time.monotonic) -> StereoCamera:
+    """Open both cameras (a video file path replays a recording through the same code)."""
+    cap_l = open_capture(left, factory)
+    try:
+        cap_r = open_capture(right, factory)
+    except Exception:
+        cap_l.release()
+        raise
+    return StereoCamera(cap_l, cap_r, clock)
+
+
+def _read_rgb(path: Path) -> NDArray[np.uint8]:
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DeviceError(f"{path}: not a readable image")
+    return _to_rgb(image, str(path))
+
+
+def replay_pairs(folder: str | Path) -> list[tuple[Path, Path]]:
+    """The image pairs of a replay folder, in order; ConfigError if it holds none."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise ConfigError(f"{root}: replay folder not found")
+    if (root / "left.png").is_file() and (root / "right.png").is_file():
+        return [(root / "left.png", root / "right.png")]
+    lefts = sorted(root.glob("left_*.png"))
+    pairs = []
+    for left in lefts:
+        right = left.with_name("right_" + left.name[len("left_"):])
+        if not right.is_file():
+            raise ConfigError(f"{root}: {left.name} has no partner {right.name}")
+        pairs.append((left, right))
+    if not pairs:
+        raise ConfigError(f"{root}: expected left.png + right.png or left_*.png/right_*.png pairs")
+    return pairs
+
+
+class FolderReplay:
+    """Replays a folder's image pairs in order; ``loop`` restarts at the end, otherwise the last
+    pair is served again (a still scene)."""
+
+    def __init__(self, folder: str | Path, *, loop: bool = False,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.pairs = replay_pairs(folder)
+        self._loop = loop
+        self._clock = clock
+        self._next = 0
+
+    def capture(self) -> StereoShot:
+        i = self._next
+        if i >= len(self.pairs):
+            i = 0 if self._loop else len(self.pairs) - 1
+        self._next = i + 1
+        left_path, right_path = self.pairs[i]
+        left = _read_rgb(left_path)
+        t_l = self._clock()
+        right = _read_rgb(right_path)
+        return StereoShot(left, right, t_l, self._clock())
+
+    def close(self) -> None:
+        self._next = 0
+
+    def __enter__(self) -> FolderReplay:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

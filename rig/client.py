@@ -1,0 +1,230 @@
+"""The control computer's side of the rig link (blocking sockets, one request at a time).
+
+:class:`RigClient` connects, says hello, and sends commands with increasing sequence numbers.
+Every request has a timeout; a broken or silent link is closed and reopened with exponential
+backoff, and the same request (same ``seq``) is sent again: the server acknowledges a repeated
+``seq`` without applying anything twice. Before sending, a voltage command is checked again here:
+the drive limits and the beam-current limit (``current_matrix``, from the sample's resistor
+network) and the calibrated range the server announced.
+"""
+
+from __future__ import annotations
+
+import itertools
+import socket
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.backend import Limits, check_limits
+from control.errors import DeviceError, LimitError
+from rig import protocol
+
+Connect = Callable[[tuple[str, int], float], socket.socket]
+
+
+@dataclass(frozen=True)
+class ClientOptions:
+    """Timeouts (s) and the reconnect policy: ``retries`` reconnections per request, waiting
+    ``backoff_s`` then doubling up to ``backoff_max_s``."""
+
+    connect_timeout_s: float = 2.0
+    timeout_s: float = 2.0
+    retries: int = 5
+    backoff_s: float = 0.05
+    backoff_max_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class Ack:
+    """What the server applied: ``volts`` (P,) quantised port volts (V), ``counts`` every
+    channel's count, ``outputs`` the emulated output-pin duties (``None`` on hardware)."""
+
+    seq: int
+    volts: NDArray[np.float64]
+    counts: tuple[int, ...]
+    outputs: tuple[int, ...] | None
+    repeat: bool
+
+
+def _connect(address: tuple[str, int], timeout_s: float) -> socket.socket:
+    return socket.create_connection(address, timeout=timeout_s)
+
+
+class RigClient:
+    """A controller (or ``role="monitor"``) connection to a rig server at ``host:port``.
+
+    ``current_matrix_ma_per_v`` (B, P) and ``limits`` are the control side's own copy of the
+    limits; ``connect`` and ``sleep`` are passed in for tests. Connects on construction."""
+
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        current_matrix_ma_per_v: NDArray[np.float64],
+        limits: Limits,
+        *,
+        role: str = "controller",
+        options: ClientOptions = ClientOptions(),
+        connect: Connect = _connect,
+        sleep: Callable[[float], None] = time.sleep,
+        session: str | None = None,
+    ) -> None:
+        self.address = (host, port)
+        self.current_matrix = np.asarray(current_matrix_ma_per_v, dtype=float)
+        self.n_ports = int(self.current_matrix.shape[1])
+        self.limits = limits
+        self.role = role
+        self.options = options
+        self._connect = connect
+        self._sleep = sleep
+        self.session = session or uuid.uuid4().hex
+        self._seq = itertools.count(1)
+        self._sock: socket.socket | None = None
+        self.welcome: dict[str, Any] = {}
+        self.reconnects = 0
+        self.last_ack: Ack | None = None
+        self._last_command: dict[str, Any] | None = None
+        self._open()
+
+    # ----- connection -----------------------------------------------------------------------
+    def _open(self) -> None:
+        try:
+            sock = self._connect(self.address, self.options.connect_timeout_s)
+        except OSError as exc:
+            raise DeviceError(f"rig link: cannot connect to {self.address[0]}:{self.address[1]} ({exc})") from None
+        try:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.settimeout(self.options.timeout_s)
+            protocol.send_message(sock, {"type": "hello", "version": protocol.VERSION,
+                                         "role": self.role, "session": self.session})
+            reply = protocol.recv_message(sock)
+        except (OSError, DeviceError):
+            sock.close()
+            raise
+        if reply.get("type") != "welcome":
+            sock.close()
+            raise DeviceError(f"rig link: server refused hello: {reply.get('reason', reply)}")
+        if reply.get("n_ports") != self.n_ports:
+            sock.close()
+            raise DeviceError(
+                f"rig link: server drives {reply.get('n_ports')} ports ({reply.get('sample')}), "
+                f"this controller expects {self.n_ports}"
+            )
+        self._sock = sock
+        self.welcome = reply
+
+    def _drop(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    def _request(self, message: dict[str, Any]) -> dict[str, Any]:
+        """Send ``message`` and return the reply, reconnecting and resending on link failures."""
+        delay = self.options.backoff_s
+        last: Exception | None = None
+        for attempt in range(self.options.retries + 1):
+            if attempt:
+                self._sleep(delay)
+                delay = min(2 * delay, self.options.backoff_max_s)
+            try:
+                if self._sock is None:
+                    self._open()
+                    self.reconnects += attempt > 0
+                assert self._sock is not None
+                protocol.send_message(self._sock, message)
+                reply = protocol.recv_message(self._sock)
+            except (OSError, DeviceError) as exc:
+                last = exc
+                self._drop()
+                continue
+            if reply.get("type") == "refused":
+                code, reason = reply.get("code"), reply.get("reason", "")
+                if code == "limit":
+                    raise LimitError(f"rig refused the command: {reason}")
+                raise DeviceError(f"rig refused {message.get('type')}: {reason} ({code})")
+            return reply
+        raise DeviceError(
+            f"rig link: no answer from {self.address[0]}:{self.address[1]} after "
+            f"{self.options.retries + 1} attempts ({last})"
+        )
+
+    # ----- commands -------------------------------------------------------------------------
+    def check(self, volts: NDArray[np.float64] | list[float]) -> NDArray[np.float64]:
+        """Validate ``volts`` (P,) (V) against the limits, the current limit and the server's
+        calibrated range; return them as floats or raise :class:`LimitError`."""
+        v = check_limits(np.asarray(volts, dtype=float), self.limits, self.current_matrix, self.n_ports)
+        lo = np.asarray(self.welcome.get("volts_min", [-np.inf] * self.n_ports), dtype=float)
+        hi = np.asarray(self.welcome.get("volts_max", [np.inf] * self.n_ports), dtype=float)
+        bad = np.flatnonzero((v < lo - 1e-9) | (v > hi + 1e-9))
+        if bad.size:
+            p = int(bad[0])
+            raise LimitError(
+                f"volts: port {p} = {v[p]:.4g} V is outside the rig's calibrated range [{lo[p]:.4g}, {hi[p]:.4g}] V"
+            )
+        return v
+
+    def _ack(self, reply: dict[str, Any], seq: int) -> Ack:
+        if reply.get("type") != "ack" or reply.get("seq") != seq:
+            raise DeviceError(f"rig link: expected ack of seq {seq}, got {str(reply)[:120]}")
+        outputs = reply.get("outputs")
+        ack = Ack(seq, np.asarray(reply["volts"], dtype=float), tuple(reply["counts"]),
+                  None if outputs is None else tuple(outputs), bool(reply.get("repeat")))
+        self.last_ack = ack
+        return ack
+
+    def set_volts(self, volts: NDArray[np.float64] | list[float]) -> Ack:
+        """Apply ``volts`` (P,) (V) on the rig; return what was applied."""
+        v = self.check(volts)
+        seq = next(self._seq)
+        self._last_command = {"type": "set", "seq": seq, "volts": v.tolist()}
+        return self._ack(self._request(self._last_command), seq)
+
+    def safe(self) -> Ack:
+        """Drive every port to the safe state."""
+        seq = next(self._seq)
+        self._last_command = {"type": "safe", "seq": seq}
+        return self._ack(self._request(self._last_command), seq)
+
+    def ping(self) -> dict[str, Any]:
+        """``{seq, safe}``: the last command the server holds and whether it is in the safe state
+        (feeds the watchdog)."""
+        return self._request({"type": "ping"})
+
+    def status(self) -> dict[str, Any]:
+        """Read-back of the chips' registers (and emulated outputs); see :mod:`rig.protocol`."""
+        return self._request({"type": "status"})
+
+    def holding(self) -> bool:
+        """Whether the server still holds this client's last command (not dropped to the safe
+        state by the watchdog or a reconnect since). Feeds the watchdog."""
+        pong = self.ping()
+        if self.last_ack is None:
+            return True
+        return bool(pong.get("holding")) and pong.get("seq") == self.last_ack.seq
+
+    def resend(self) -> Ack:
+        """Send the last command again with its own ``seq`` (the server re-writes it if it went
+        safe meanwhile, and applies nothing else)."""
+        if self._last_command is None:
+            raise DeviceError("rig link: no command to resend")
+        seq = int(self._last_command["seq"])
+        return self._ack(self._request(self._last_command), seq)
+
+    def close(self) -> None:
+        """Close the link (the server then drives the safe state). Idempotent."""
+        self._drop()
+
+    def __enter__(self) -> RigClient:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

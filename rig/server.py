@@ -1,0 +1,338 @@
+"""The Pi server: one TCP controller at a time drives the :class:`~rig.actuator.Actuator`.
+
+``metatwin rig serve --bind HOST:PORT [--watchdog-ms N] [--emulate] [--sample S]`` (or
+``python -m rig.server ...``). Messages are those of :mod:`rig.protocol`. Safety rules:
+
+- the safe state is written at start-up (the actuator initialises the chips with it), when the
+  controller disconnects, when the watchdog expires (no valid message from the controller within
+  ``--watchdog-ms``; any message, ``ping`` included, feeds it), on any unexpected exception, and on
+  SIGTERM/SIGINT or any other exit of :func:`serve`;
+- a command is checked completely (format, limits, calibration) before anything is written; a
+  refusal leaves the outputs as they were;
+- a second controller is refused while one is connected; monitors may only read ``status``.
+
+Once listening, the server prints ``metatwin rig: listening on HOST:PORT ...`` on stdout (flushed):
+a parent that started it with port 0 reads the port from that line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import signal
+import socket
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from control.backend import Limits
+from control.errors import DeviceError, LimitError, MetatwinError
+from rig import protocol
+from rig.actuator import Actuator
+from rig.protocol import ProtocolError
+
+MAX_CONNECTIONS = 16
+MAX_SESSION_CHARS = 64
+
+
+@dataclass
+class _Conn:
+    peer: str
+    role: str | None = None
+    close_after: bool = False
+
+
+def _refused(seq: int | None, code: str, reason: str) -> dict[str, Any]:
+    return {"type": "refused", "seq": seq, "code": code, "reason": reason}
+
+
+class RigServer:
+    """Protocol state around one actuator. ``outputs``: the emulated chips' output-pin duties
+    (``None`` on hardware); ``log`` receives one line per event."""
+
+    def __init__(
+        self,
+        actuator: Actuator,
+        *,
+        sample_name: str,
+        port_names: Sequence[str],
+        watchdog_s: float,
+        outputs: Callable[[], list[int]] | None = None,
+        log: Callable[[str], None] = lambda line: print(line, file=sys.stderr, flush=True),
+    ) -> None:
+        self.actuator = actuator
+        self.sample_name = sample_name
+        self.port_names = list(port_names)
+        self.watchdog_s = watchdog_s
+        self._outputs = outputs
+        self._log = log
+        self.controller: _Conn | None = None
+        self.session: str | None = None
+        self.last_seq: int | None = None
+        self.last_counts: list[int] | None = None
+        self.watchdog_trips = 0
+        self.n_connections = 0
+        self._watchdog: asyncio.TimerHandle | None = None
+        self._open: dict[asyncio.Task[None], asyncio.StreamWriter] = {}
+
+    # ----- safety ---------------------------------------------------------------------------
+    def drive_safe(self, why: str) -> None:
+        """Write the safe state; log (never raise) if the bus fails."""
+        try:
+            self.actuator.safe()
+            self._log(f"metatwin rig: safe state ({why})")
+        except Exception as exc:  # the last line of defence: keep serving, report loudly
+            self._log(f"metatwin rig: FAILED to write the safe state ({why}): {exc}")
+
+    def _feed_watchdog(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+        self._watchdog = asyncio.get_running_loop().call_later(self.watchdog_s, self._expire)
+
+    def _stop_watchdog(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+            self._watchdog = None
+
+    def _expire(self) -> None:
+        self._watchdog = None
+        if not self.actuator.is_safe:
+            self.watchdog_trips += 1
+            self.drive_safe(f"watchdog: no command for {self.watchdog_s * 1e3:.0f} ms")
+
+    # ----- messages -------------------------------------------------------------------------
+    def _welcome(self, conn: _Conn, msg: dict[str, Any]) -> dict[str, Any]:
+        if conn.role is not None:
+            raise ProtocolError("hello was already received on this connection")
+        version, role, session = msg.get("version"), msg.get("role"), msg.get("session", "")
+        if version != protocol.VERSION:
+            conn.close_after = True
+            raise ProtocolError(f"protocol version {version!r} not supported; this server speaks {protocol.VERSION}")
+        if role not in protocol.ROLES:
+            raise ProtocolError(f"'role' must be one of {', '.join(protocol.ROLES)}, got {role!r}")
+        if not isinstance(session, str) or len(session) > MAX_SESSION_CHARS:
+            raise ProtocolError(f"'session' must be a string of at most {MAX_SESSION_CHARS} characters")
+        if role == "controller":
+            if self.controller is not None:
+                conn.close_after = True
+                return _refused(None, "state", f"another controller is connected ({self.controller.peer})")
+            self.controller = conn
+            if session != self.session:
+                self.session, self.last_seq, self.last_counts = session, None, None
+            self._log(f"metatwin rig: controller {conn.peer} connected (session {session!r})")
+        conn.role = role
+        amp, lim = self.actuator.amp, self.actuator.limits
+        return {
+            "type": "welcome", "version": protocol.VERSION, "role": role, "sample": self.sample_name,
+            "n_ports": self.actuator.n_ports, "port_names": self.port_names,
+            "volts_min": amp.volts_min.tolist(), "volts_max": amp.volts_max.tolist(),
+            "limits": {"min_volts": lim.min_volts, "max_volts": lim.max_volts,
+                       "max_current_ma": lim.max_current_ma},
+            "watchdog_ms": self.watchdog_s * 1e3, "emulated": self._outputs is not None,
+            "last_seq": self.last_seq if role == "controller" else None,
+        }
+
+    def _outputs_now(self) -> list[int] | None:
+        return None if self._outputs is None else self._outputs()
+
+    def _command(self, seq: int, counts: list[int]) -> dict[str, Any]:
+        if self.last_seq is not None and seq < self.last_seq:
+            return _refused(seq, "state", f"seq {seq} is older than the last command ({self.last_seq})")
+        repeat = seq == self.last_seq
+        if repeat and counts != self.last_counts:
+            return _refused(seq, "state", f"seq {seq} was already used for a different command")
+        if not repeat or self.actuator.counts != counts:
+            applied = self.actuator.apply_counts(counts)
+        else:
+            applied = self.actuator.amp.to_volts(counts)
+        self.last_seq, self.last_counts = seq, list(counts)
+        return {"type": "ack", "seq": seq, "volts": applied.tolist(), "counts": counts,
+                "outputs": self._outputs_now(), "repeat": repeat}
+
+    def _dispatch(self, conn: _Conn, msg: dict[str, Any]) -> dict[str, Any]:
+        kind = msg["type"]
+        if kind == "hello":
+            return self._welcome(conn, msg)
+        if conn.role is None:
+            raise ProtocolError("send hello first")
+        if conn is self.controller:
+            self._feed_watchdog()
+        if kind == "ping":
+            mine = conn is self.controller
+            return {"type": "pong", "seq": self.last_seq if mine else None, "safe": self.actuator.is_safe,
+                    "holding": mine and self.last_counts is not None and self.actuator.counts == self.last_counts}
+        if kind == "status":
+            counts = self.actuator.read_counts()
+            return {"type": "status", "seq": self.last_seq, "safe": self.actuator.is_safe,
+                    "counts": counts, "volts": self.actuator.amp.to_volts(counts).tolist(),
+                    "outputs": self._outputs_now(), "controller": self.controller is not None,
+                    "watchdog_trips": self.watchdog_trips}
+        if kind in ("set", "safe"):
+            if conn is not self.controller:
+                return _refused(protocol.peek_seq(msg), "state", "only the controller may actuate")
+            seq = protocol.get_seq(msg)
+            if kind == "safe":
+                return self._command(seq, list(self.actuator.safe_counts))
+            volts = protocol.get_volts(msg, self.actuator.n_ports)
+            return self._command(seq, self.actuator.plan(volts))
+        raise ProtocolError(f"unknown message type {kind[:32]!r}; expected hello, set, safe, ping or status")
+
+    # ----- connections ----------------------------------------------------------------------
+    async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        """Serve one connection until it closes or breaks the framing."""
+        sock = writer.get_extra_info("socket")
+        if sock is not None:
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        peer = writer.get_extra_info("peername")
+        conn = _Conn(peer=f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer))
+        self.n_connections += 1
+        task = asyncio.current_task()
+        if task is not None:
+            self._open[task] = writer
+        try:
+            if self.n_connections > MAX_CONNECTIONS:
+                conn.close_after = True
+                await self._send(writer, _refused(None, "state", f"at most {MAX_CONNECTIONS} connections"))
+                return
+            while not conn.close_after:
+                try:
+                    body = await protocol.read_frame(reader)
+                except ProtocolError as exc:
+                    await self._send(writer, _refused(None, "protocol", str(exc)))
+                    break
+                if body is None:
+                    break
+                msg: dict[str, Any] = {}
+                try:
+                    msg = protocol.decode(body)
+                    reply = self._dispatch(conn, msg)
+                except ProtocolError as exc:
+                    reply = _refused(protocol.peek_seq(msg), "protocol", str(exc))
+                except LimitError as exc:
+                    reply = _refused(protocol.peek_seq(msg), "limit", str(exc))
+                except DeviceError as exc:
+                    self.drive_safe(f"device error: {exc}")
+                    reply = _refused(protocol.peek_seq(msg), "device", str(exc))
+                await self._send(writer, reply)
+        except (ConnectionError, OSError):
+            pass
+        except Exception as exc:  # any other failure: safe state, drop the connection, keep serving
+            self._log(f"metatwin rig: error on {conn.peer}: {type(exc).__name__}: {exc}")
+            self.drive_safe("exception")
+        finally:
+            self.n_connections -= 1
+            if task is not None:
+                self._open.pop(task, None)
+            if conn is self.controller:
+                self.controller = None
+                self._stop_watchdog()
+                self.drive_safe(f"controller {conn.peer} disconnected")
+            writer.close()
+            with contextlib.suppress(Exception):
+                await writer.wait_closed()
+
+    @staticmethod
+    async def _send(writer: asyncio.StreamWriter, message: dict[str, Any]) -> None:
+        writer.write(protocol.encode(message))  # one write per frame
+        await writer.drain()
+
+    async def serve(self, host: str, port: int, stop: asyncio.Event, announce: Callable[[str], None]) -> None:
+        """Listen on ``host:port`` until ``stop`` is set; the safe state is written on the way out."""
+        try:
+            server = await asyncio.start_server(self.handle, host, port, reuse_address=True)
+            bound = server.sockets[0].getsockname()
+            announce(f"metatwin rig: listening on {bound[0]}:{bound[1]} ({self.sample_name}, "
+                     f"{'emulated PCA9685' if self._outputs is not None else 'PCA9685 on i2c'}, "
+                     f"watchdog {self.watchdog_s * 1e3:.0f} ms)")
+            async with server:
+                await stop.wait()
+                server.close()
+                for writer in list(self._open.values()):
+                    writer.close()  # handlers see the end of stream and clean up
+                if self._open:
+                    await asyncio.wait(list(self._open), timeout=2.0)
+        finally:
+            self._stop_watchdog()
+            self.drive_safe("server exit")
+
+
+# ----- command line -------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The flags of ``metatwin rig serve``."""
+    parser.add_argument("--bind", default="127.0.0.1:8765", metavar="HOST:PORT",
+                        help="address to listen on (port 0: any free port; default 127.0.0.1:8765)")
+    parser.add_argument("--watchdog-ms", type=float, default=1000.0, metavar="N",
+                        help="drive the safe state when the controller is silent this long (default 1000)")
+    parser.add_argument("--emulate", action="store_true", help="emulated PCA9685 chips instead of /dev/i2c-1")
+    parser.add_argument("--sample", default="4x4", help="sample preset: port count and current limits (default 4x4)")
+    parser.add_argument("--calibration", default=None, metavar="FILE",
+                        help="rig calibration TOML (default: rig/calibration.toml shipped with metatwin)")
+    parser.add_argument("--i2c-bus", type=int, default=1, metavar="N", help="I2C bus number (default 1: /dev/i2c-1)")
+    parser.add_argument("--min-volts", type=float, default=Limits.min_volts, help="lowest port volts (V)")
+    parser.add_argument("--max-volts", type=float, default=Limits.max_volts, help="highest port volts (V)")
+    parser.add_argument("--max-current-ma", type=float, default=Limits.max_current_ma, help="beam current limit (mA)")
+
+
+def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None) -> int:
+    """Build the actuator from ``args`` and serve until SIGTERM/SIGINT/SIGHUP."""
+    import smbus2
+
+    from control.errors import ConfigError
+    from rig.amplifier import load_config
+    from rig.emulator import EmulatedI2C
+    from twin.actuation.network import build_network
+    from twin.samples import get_sample
+
+    if not args.watchdog_ms > 0:
+        raise ConfigError(f"--watchdog-ms must be positive, got {args.watchdog_ms}")
+    limits = Limits(args.min_volts, args.max_volts, args.max_current_ma)
+    host, port = protocol.parse_host_port(args.bind)
+    sample = get_sample(args.sample)
+    network = build_network(sample)
+    config = load_config(args.calibration)
+    chips = config.chips_for(sample.n_ports)
+    emulator = EmulatedI2C(chips) if args.emulate else None
+    try:
+        bus = emulator.smbus() if emulator is not None else smbus2.SMBus(args.i2c_bus)
+    except OSError as exc:
+        raise DeviceError(f"cannot open /dev/i2c-{args.i2c_bus}: {exc.strerror}; use --emulate without hardware") from None
+    try:
+        with Actuator(bus, config, sample.n_ports, limits, network.current_matrix) as actuator:
+            server = RigServer(actuator, sample_name=sample.name, port_names=sample.port_names,
+                               watchdog_s=args.watchdog_ms / 1e3,
+                               outputs=emulator.output_counts if emulator is not None else None)
+            asyncio.run(_main(server, host, port, announce or (lambda s: print(s, flush=True))))
+    finally:
+        bus.close()
+        if emulator is not None:
+            emulator.close()
+    return 0
+
+
+async def _main(server: RigServer, host: str, port: int, announce: Callable[[str], None]) -> None:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            loop.add_signal_handler(sig, stop.set)
+    await server.serve(host, port, stop, announce)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m rig.server``: the same flags as ``metatwin rig serve``."""
+    parser = argparse.ArgumentParser(prog="python -m rig.server", description="metatwin rig server")
+    add_arguments(parser)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except MetatwinError as exc:
+        print(f"metatwin: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

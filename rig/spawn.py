@@ -1,0 +1,125 @@
+"""Start the rig server as a separate process (for HIL, the benchmark and tests).
+
+:func:`start_server` runs ``python -m rig.server --bind HOST:0 ...``, waits for its ``listening on``
+line to learn the port, and returns a :class:`ServerProcess` context manager that stops it with
+SIGTERM (the server then writes the safe state) and kills it if it does not exit in time.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import selectors
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import TracebackType
+from typing import IO, Any
+
+from control.backend import Limits
+from control.errors import DeviceError
+
+_LISTENING = re.compile(r"listening on (\S+):(\d+)")
+
+
+@dataclass
+class ServerProcess:
+    """A running server: ``host``/``port`` it listens on and its :class:`subprocess.Popen`."""
+
+    proc: subprocess.Popen[str]
+    host: str
+    port: int
+
+    @property
+    def address(self) -> str:
+        return f"{self.host}:{self.port}"
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def stop(self, timeout_s: float = 5.0) -> int:
+        """SIGTERM, wait up to ``timeout_s``, then SIGKILL; return the exit code. Idempotent."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout_s)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        return int(self.proc.returncode)
+
+    def __enter__(self) -> ServerProcess:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+
+def server_command(
+    sample_name: str,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    watchdog_ms: float = 1000.0,
+    emulate: bool = True,
+    calibration: str | None = None,
+    limits: Limits = Limits(),
+    python: str = sys.executable,
+) -> list[str]:
+    """The argv of a server process."""
+    cmd = [python, "-m", "rig.server", "--bind", f"{host}:{port}", "--sample", sample_name,
+           "--watchdog-ms", repr(float(watchdog_ms)), "--min-volts", repr(limits.min_volts),
+           "--max-volts", repr(limits.max_volts), "--max-current-ma", repr(limits.max_current_ma)]
+    if emulate:
+        cmd.append("--emulate")
+    if calibration is not None:
+        cmd += ["--calibration", str(calibration)]
+    return cmd
+
+
+def start_server(
+    sample_name: str,
+    *,
+    host: str = "127.0.0.1",
+    watchdog_ms: float = 1000.0,
+    emulate: bool = True,
+    calibration: str | None = None,
+    limits: Limits = Limits(),
+    stderr: IO[Any] | int | None = None,
+    ready_timeout_s: float = 30.0,
+    extra_args: Sequence[str] = (),
+) -> ServerProcess:
+    """Start a server on ``host`` (an ephemeral port) and wait until it listens."""
+    cmd = server_command(sample_name, host=host, watchdog_ms=watchdog_ms, emulate=emulate,
+                         calibration=calibration, limits=limits) + list(extra_args)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
+    assert proc.stdout is not None
+    deadline = time.monotonic() + ready_timeout_s
+    line = ""
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        while time.monotonic() < deadline:
+            if not sel.select(timeout=max(0.0, deadline - time.monotonic())):
+                break
+            line = proc.stdout.readline()
+            if not line:
+                break
+            m = _LISTENING.search(line)
+            if m:
+                return ServerProcess(proc, m.group(1), int(m.group(2)))
+    code = proc.poll()
+    if code is None:
+        proc.kill()
+        proc.wait()
+    raise DeviceError(
+        f"rig server did not start within {ready_timeout_s:.0f} s (exit code {proc.returncode}, "
+        f"last output {line.strip()!r}); command: {' '.join(cmd)}"
+    )
