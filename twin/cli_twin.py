@@ -1,9 +1,159 @@
-"""Subcommands of this package (filled in by its issue)."""
+"""``metatwin settle``, ``metatwin network`` and ``metatwin export``."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from control.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
-    """Add this package's subcommands to the ``metatwin`` parser."""
+    """Add the twin's subcommands to the ``metatwin`` parser."""
+    p = sub.add_parser("settle", help="steady state of the twin under port voltages")
+    _common(p)
+    p.add_argument("--from-flat", action="store_true", help="start from the 0 V state (default: warm)")
+    p.add_argument("--save-frames", metavar="DIR", help="also render left.png, right.png, truth.json")
+    p.set_defaults(func=_settle)
+    p = sub.add_parser("network", help="resistor network: node potentials and beam currents")
+    _common(p)
+    p.set_defaults(func=_network)
+    p = sub.add_parser("export", help="write the twin's scene as MJCF for MuJoCo's viewer")
+    p.add_argument("--sample", default="4x4")
+    p.add_argument("--out", required=True)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.set_defaults(func=_export)
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sample", default="4x4", help="preset: 4x4, 8x8, 2x2-nonlinear, 3x3-optical, 1x8-beams")
+    p.add_argument("--volts", default=None, help="comma-separated port volts in port order (default all 0)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override e.g. field.tesla=0.2, pi.young_gpa=3, pi.thickness_um=8")
+    p.add_argument("--json", action="store_true")
+
+
+def parse_volts(text: str | None, n_ports: int) -> np.ndarray:
+    """Parse ``--volts`` (comma-separated) into (n_ports,) volts; one-line errors."""
+    if text is None:
+        return np.zeros(n_ports)
+    try:
+        vals = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError(f"--volts: '{text}' is not a comma-separated list of numbers") from None
+    if len(vals) != n_ports:
+        raise ConfigError(f"--volts: expected {n_ports} port voltages, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise ConfigError("--volts: every port voltage must be a finite number (got NaN or inf)")
+    return np.array(vals)
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from twin.config import twin_config
+    from twin.overrides import parse_assignments
+
+    return twin_config(args.sample, parse_assignments(args.set))
+
+
+def _emit(args: argparse.Namespace, out: dict[str, Any], lines: list[str]) -> None:
+    if args.json:
+        json.dump(out, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        sys.stdout.write("\n".join(lines) + "\n")
+
+
+def _settle(args: argparse.Namespace) -> int:
+    from twin.backend import open_twin
+
+    cfg = _config(args)
+    volts = parse_volts(args.volts, cfg.sample.n_ports)
+    t0 = time.perf_counter()
+    twin = open_twin(cfg.sample, field=cfg.field, perturbation=cfg.perturbation, camera=cfg.camera,
+                     sim=cfg.sim)
+    build_s = time.perf_counter() - t0
+    with twin:
+        twin.apply(volts)
+        stats = twin.last
+        dz = twin.node_dz_mm()
+        sol = twin.network.solve(volts)
+        if args.save_frames:
+            from twin.render import save_frames
+
+            frame = twin.capture()
+            save_frames(args.save_frames, frame.left, frame.right, {
+                "sample": cfg.sample.name, "nodes": list(cfg.sample.node_names),
+                "node_dz_mm": dz.tolist(), "node_xyz_mm": twin.node_xyz_mm().tolist(),
+                "volts": volts.tolist(),
+            })
+    out = {
+        "sample": cfg.sample.name,
+        "nodes": list(cfg.sample.node_names),
+        "node_z_mm": [round(float(z), 6) for z in dz],
+        "max_current_mA": sol.max_current_ma,
+        "max_current_ma": sol.max_current_ma,
+        "steps": stats.iterations,
+        "wall_s": stats.wall_s,
+        "build_s": build_s,
+    }
+    lines = [f"{n}  {z:+.4f} mm" for n, z in zip(cfg.sample.node_names, dz, strict=True)]
+    lines.append(f"max current {sol.max_current_ma:.3f} mA; {stats.iterations} Newton steps in "
+                 f"{stats.wall_s * 1e3:.1f} ms (model built in {build_s:.2f} s)")
+    _emit(args, out, lines)
+    return 0
+
+
+def _network(args: argparse.Namespace) -> int:
+    from twin.actuation.network import build_network
+
+    cfg = _config(args)
+    volts = parse_volts(args.volts, cfg.sample.n_ports)
+    net = build_network(cfg.sample, cut=cfg.perturbation.cut)
+    sol = net.solve(volts)
+    s = cfg.sample
+    out = {
+        "sample": s.name,
+        "ports": [{"name": n, "volts": float(v)} for n, v in zip(s.port_names, volts, strict=True)],
+        "nodes": [{"name": n, "volts": float(v)} for n, v in zip(s.node_names, sol.node_volts, strict=True)],
+        "beams": [
+            {"name": b.name, "from": b.start, "to": b.end, "resistance_ohm": float(r),
+             "current_mA": float(i), "open": bool(g == 0.0)}
+            for b, r, i, g in zip(s.beams, net.resistance_ohm, sol.beam_current_ma, net.conductance_s,
+                                  strict=True)
+        ],
+        "max_current_mA": sol.max_current_ma,
+    }
+    lines = [f"{b['name']:>8} {b['from']:>5} -> {b['to']:<5} {b['resistance_ohm']:8.2f} ohm "
+             f"{b['current_mA']:+8.3f} mA" for b in out["beams"]]
+    lines.append(f"max current {sol.max_current_ma:.3f} mA")
+    _emit(args, out, lines)
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    import mujoco
+
+    from twin.config import twin_config
+    from twin.models.device import build_device
+    from twin.models.scene import add_scene
+    from twin.overrides import parse_assignments
+
+    cfg = twin_config(args.sample, parse_assignments(args.set))
+    spec, layout = build_device(cfg.sample, cfg.sim.render_ds_mm, cfg.perturbation.cut)
+    add_scene(spec, cfg.sample, cfg.camera, layout.node_bodies)
+    spec.compile()
+    xml = spec.to_xml()
+    try:
+        with open(args.out, "w") as fh:
+            fh.write(xml)
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot write '{args.out}': {exc.strerror}") from None
+    mujoco.MjModel.from_xml_path(args.out)  # prove that plain MuJoCo loads it
+    print(f"wrote {args.out} ({len(layout.rods)} rods, cameras 'left' and 'right')")
+    return 0

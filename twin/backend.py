@@ -1,0 +1,183 @@
+"""The twin backend: port volts -> network currents -> Lorentz loads -> fast static solve ->
+MuJoCo rods posed -> two rendered camera images.
+
+``apply`` checks the limits before anything moves, then settles (the fast model's equilibrium,
+warm-started from the previous state). ``capture`` poses the MuJoCo flex rods on that equilibrium
+and renders the stereo pair; the frame carries the ground truth (node positions and their
+out-of-plane displacement from the 0 V state, which is what the cameras measure against the flat
+reference frame).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from types import TracebackType
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from control.backend import Frame, Limits, check_limits
+from twin.actuation.field import FieldSpec
+from twin.actuation.network import build_network
+from twin.cameras import CameraSpec, default_camera
+from twin.models.device import build_device
+from twin.models.scene import add_scene
+from twin.perturb import Perturbation
+from twin.pose import RodPoser
+from twin.samples import Sample
+from twin.statics.solver import build_reduced, solve_static
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """Simulation settings. ``ds_mm``: fine centre-line edge of the condensed rods; ``render_ds_mm``:
+    edge of the MuJoCo rods that are rendered; ``tol_mm``: steady-state criterion (largest Newton
+    update of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off."""
+
+    ds_mm: float = 0.05
+    render_ds_mm: float = 0.3
+    tol_mm: float = 1e-7
+    node_joint: str = "pin"
+    gravity: bool = True
+
+
+@dataclass
+class SettleStats:
+    iterations: int = 0
+    wall_s: float = 0.0
+
+
+@dataclass
+class TwinBackend:
+    """The simulated device behind the :class:`control.backend.Backend` contract."""
+
+    sample: Sample
+    field_spec: FieldSpec = field(default_factory=FieldSpec)
+    perturbation: Perturbation = field(default_factory=Perturbation)
+    camera: CameraSpec | None = None
+    sim: SimSpec = field(default_factory=SimSpec)
+    seed: int = 0
+    limits_: Limits = field(default_factory=Limits)
+
+    def __post_init__(self) -> None:
+        p = self.perturbation
+        self.network = build_network(self.sample, cut=p.cut)
+        self.reduced = build_reduced(
+            self.sample, self.field_spec, cut=p.cut, point_masses=p.point_masses,
+            node_joint=self.sim.node_joint, ds_mm=self.sim.ds_mm, gravity=self.sim.gravity,
+        )
+        zero = np.zeros(len(self.sample.beams))
+        self._q_ref = solve_static(self.reduced, zero, tol_mm=self.sim.tol_mm).q
+        self._q = self._q_ref.copy()
+        self._volts = np.zeros(self.sample.n_ports)
+        self._current = zero
+        self.last = SettleStats()
+        self._model: mujoco.MjModel | None = None
+        self._renderer: object | None = None
+
+    # ----- Backend contract ---------------------------------------------------------------------
+    @property
+    def n_ports(self) -> int:
+        return self.sample.n_ports
+
+    @property
+    def limits(self) -> Limits:
+        return self.limits_
+
+    def apply(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
+        v = check_limits(volts, self.limits_, self.network.current_matrix, self.n_ports)
+        self.settle(v)
+        return v
+
+    def settle(self, volts: NDArray[np.float64], from_flat: bool = False) -> SettleStats:
+        """Steady state under ``volts`` (no limit check: use :meth:`apply` for commands)."""
+        t0 = time.perf_counter()
+        current = self.network.current_matrix @ np.asarray(volts, dtype=float)
+        res = solve_static(self.reduced, current, None if from_flat else self._q, tol_mm=self.sim.tol_mm)
+        self._q, self._volts, self._current = res.q, np.asarray(volts, dtype=float), current
+        self.last = SettleStats(res.iterations, time.perf_counter() - t0)
+        return self.last
+
+    def capture(self) -> Frame:
+        from twin.render import StereoRenderer
+
+        model, data = self._posed()
+        if self._renderer is None:
+            self._renderer = StereoRenderer(model, self._camera, np.random.default_rng(self.seed))
+        t0 = time.monotonic()
+        left, right = self._renderer.render(data)  # type: ignore[attr-defined]
+        t1 = time.monotonic()
+        return Frame(left, right, self._volts.copy(), t0, t1, self.node_xyz_mm(), self.node_dz_mm())
+
+    def reset(self) -> None:
+        self._q = self._q_ref.copy()
+        self._volts = np.zeros(self.n_ports)
+        self._current = np.zeros(len(self.sample.beams))
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()  # type: ignore[attr-defined]
+            self._renderer = None
+        self.reset()
+
+    def __enter__(self) -> TwinBackend:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+    # ----- ground truth and models --------------------------------------------------------------
+    @property
+    def beam_current_ma(self) -> NDArray[np.float64]:
+        return self._current.copy()
+
+    def node_xyz_mm(self) -> NDArray[np.float64]:
+        """(K, 3) node positions (sample frame, mm) in the current state."""
+        u = self._q[self.reduced.node_dof]
+        return np.c_[self.sample.node_xy_mm, np.zeros(self.sample.n_nodes)] + u
+
+    def node_dz_mm(self) -> NDArray[np.float64]:
+        """(K,) out-of-plane node displacement from the 0 V state (mm), node order."""
+        dof = self.reduced.node_dof[:, 2]
+        return np.asarray(self._q[dof] - self._q_ref[dof])
+
+    @property
+    def _camera(self) -> CameraSpec:
+        return self.camera or default_camera(self.sample)
+
+    def mujoco_model(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        """The rendered scene: device rods + cameras, lights, markers (built once)."""
+        if self._model is None:
+            spec, layout = build_device(self.sample, self.sim.render_ds_mm, self.perturbation.cut)
+            add_scene(spec, self.sample, self._camera, layout.node_bodies)
+            self._model = spec.compile()
+            self._data = mujoco.MjData(self._model)
+            self._poser = RodPoser(self._model, layout, self.reduced)
+        return self._model, self._data
+
+    def _posed(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        model, data = self.mujoco_model()
+        self._poser.write(data, self._q, self._current)
+        mujoco.mj_kinematics(model, data)  # bodies (markers) ...
+        mujoco.mj_comPos(model, data)
+        mujoco.mj_camlight(model, data)  # ... cameras and lights ...
+        mujoco.mj_flex(model, data)  # ... and the rods' rendered vertices
+        return model, data
+
+
+def open_twin(
+    sample: Sample,
+    *,
+    field: FieldSpec | None = None,
+    perturbation: Perturbation | None = None,
+    camera: CameraSpec | None = None,
+    seed: int = 0,
+    sim: SimSpec | None = None,
+    limits: Limits | None = None,
+) -> TwinBackend:
+    """A twin of ``sample`` in ``field`` with ``perturbation`` (the plant of a scenario)."""
+    return TwinBackend(sample, field or FieldSpec(), perturbation or Perturbation(), camera,
+                       sim or SimSpec(), seed, limits or Limits())

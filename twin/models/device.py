@@ -1,0 +1,156 @@
+"""The metasurface as MuJoCo 4 1D flex rods (MjSpec), the device apart from the scene.
+
+Units mm-mg-ms (force mN, pressure kPa): SI fails to compile for a 7.5 um film. Each row and each
+column is ONE continuous rod from port to port along the true serpentine centre line, with the
+polyimide box section (``sectionsize`` = half-width, half-thickness; thin direction along z),
+inextensible edges (``<edge equality="true"/>``) and both port edges clamped (``<pin>`` of the
+first and last two points). Rows and columns are tied at every crossing by a ``connect``
+constraint between the vertex of the row and the vertex of the column that sit on the node.
+The row's node vertex bodies are the node bodies (markers attach there).
+
+A cut beam splits its rod in two at the beam's middle (both halves stay clamped at their other
+ends); an added mass is added to the vertex body nearest its position (with gravity on).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from twin.geometry import beam_length_mm, resample, serpentine_centerline, to_sample_frame
+from twin.samples import Sample
+from twin.statics.superelement import GRAVITY_MM_MS2, line_mass_mg_per_mm
+
+
+@dataclass(frozen=True)
+class RodPiece:
+    """One flexcomp rod: its name, points (n+1, 3) mm, and per point the (beam index, arc
+    fraction within that beam) it represents (for mapping the fast model onto it)."""
+
+    name: str
+    points: NDArray[np.float64]
+    beam: NDArray[np.int64]
+    frac: NDArray[np.float64]
+    pinned_start: bool
+    pinned_end: bool
+
+
+@dataclass(frozen=True)
+class DeviceLayout:
+    """What the device builder made: rods, and per node the row vertex body (and column vertex)."""
+
+    rods: tuple[RodPiece, ...]
+    node_bodies: tuple[str, ...]
+    node_col_bodies: tuple[str, ...]
+
+
+def _chains(sample: Sample) -> list[tuple[str, list[int]]]:
+    chains: dict[str, list[int]] = {}
+    for i, b in enumerate(sample.beams):
+        chains.setdefault(b.name.split(".")[0], []).append(i)
+    return list(chains.items())
+
+
+def rod_pieces(sample: Sample, ds_mm: float, cut: tuple[str, ...] = ()) -> list[RodPiece]:
+    """Continuous rods for rows and columns, split in the middle of every cut beam."""
+    out: list[RodPiece] = []
+    for chain, beams in _chains(sample):
+        pts: list[NDArray[np.float64]] = []
+        bidx: list[NDArray[np.int64]] = []
+        frac: list[NDArray[np.float64]] = []
+        piece = 0
+        start_pinned = True
+        for bi in beams:
+            beam = sample.beams[bi]
+            line = serpentine_centerline(sample.serpentine, beam_length_mm(beam))
+            local = resample(line, ds_mm)
+            xy = to_sample_frame(beam, local)
+            f = np.linspace(0.0, 1.0, len(xy))
+            if beam.name in cut:
+                m = len(xy) // 2
+                pts.append(xy[: m + 1] if not pts else xy[1 : m + 1])
+                bidx.append(np.full(len(pts[-1]), bi))
+                frac.append(f[: m + 1] if len(pts[-1]) == m + 1 else f[1 : m + 1])
+                out.append(_piece(f"{chain}_{piece}", pts, bidx, frac, start_pinned, False))
+                piece += 1
+                start_pinned = False
+                pts, bidx, frac = [xy[m:]], [np.full(len(xy) - m, bi)], [f[m:]]
+                continue
+            sl = slice(0, None) if not pts else slice(1, None)
+            pts.append(xy[sl])
+            bidx.append(np.full(len(xy[sl]), bi))
+            frac.append(f[sl])
+        out.append(_piece(f"{chain}_{piece}" if piece else chain, pts, bidx, frac, start_pinned, True))
+    return out
+
+
+def _piece(name: str, pts: list[NDArray[np.float64]], bidx: list[NDArray[np.int64]],
+           frac: list[NDArray[np.float64]], p0: bool, p1: bool) -> RodPiece:
+    xy = np.concatenate(pts)
+    return RodPiece(name, np.c_[xy, np.zeros(len(xy))], np.concatenate(bidx), np.concatenate(frac), p0, p1)
+
+
+def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), timestep_ms: float = 0.1,
+               damping: float = 0.0, gravity: bool = True) -> tuple[str, list[RodPiece]]:
+    """MJCF text of the device (rods, clamps, crossing connects) and its rod pieces."""
+    pi = sample.pi
+    hw, ht = pi.width_um / 2e3, pi.thickness_um / 2e3
+    lam = line_mass_mg_per_mm(sample)
+    rods = rod_pieces(sample, ds_mm, cut)
+    g = f"0 0 {-GRAVITY_MM_MS2 if gravity else 0.0}"
+    parts = [
+        '<mujoco model="metasurface">',
+        '<compiler autolimits="true"/>',
+        f'<option timestep="{timestep_ms}" integrator="discrete" solver="Newton" gravity="{g}"/>',
+        "<worldbody>",
+    ]
+    for rod in rods:
+        n = len(rod.points)
+        length = float(np.linalg.norm(np.diff(rod.points, axis=0), axis=1).sum())
+        pins = ([0, 1] if rod.pinned_start else []) + ([n - 2, n - 1] if rod.pinned_end else [])
+        pin = f'<pin id="{" ".join(map(str, pins))}"/>' if pins else ""
+        parts.append(
+            f'<flexcomp name="{rod.name}" type="direct" dim="1" rgba="0.85 0.6 0.2 1" mass="{lam * length:.9g}" '
+            f'point="{" ".join(f"{v:.6f}" for v in rod.points.ravel())}" '
+            f'element="{" ".join(f"{i} {i + 1}" for i in range(n - 1))}">'
+            '<edge equality="true"/>'
+            f'<elasticity young="{pi.young_gpa * 1e6:.9g}" poisson="{pi.poisson}" section="box" '
+            f'sectionsize="{hw:.6g} {ht:.6g}" damping="{damping}"/>'
+            f'<contact contype="0" conaffinity="0"/>{pin}</flexcomp>'
+        )
+    parts.append("</worldbody>")
+    eq = []
+    for name in sample.node_names:
+        row_b, col_b = _node_vertices(sample, rods, name)
+        if col_b is not None:
+            eq.append(f'<connect body1="{row_b}" body2="{col_b}" anchor="0 0 0"/>')
+    if eq:
+        parts += ["<equality>", *eq, "</equality>"]
+    parts.append("</mujoco>")
+    return "\n".join(parts), rods
+
+
+def _node_vertices(sample: Sample, rods: list[RodPiece], node: str) -> tuple[str, str | None]:
+    xy = np.array(sample.point_mm(node))
+    found: list[str] = []
+    for rod in rods:
+        d = np.linalg.norm(rod.points[:, :2] - xy, axis=1)
+        j = int(np.argmin(d))
+        if d[j] < 1e-6:
+            found.append(f"{rod.name}_{j}")
+    if not found:
+        raise RuntimeError(f"device: no rod vertex on node {node}")
+    return found[0], (found[1] if len(found) > 1 else None)
+
+
+def build_device(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), **kw: float) -> tuple[
+        mujoco.MjSpec, DeviceLayout]:
+    """An MjSpec of the device and its layout (node bodies, rods)."""
+    xml, rods = device_xml(sample, ds_mm, cut, **kw)  # type: ignore[arg-type]
+    spec = mujoco.MjSpec.from_string(xml)
+    rows, cols = zip(*(_node_vertices(sample, rods, n) for n in sample.node_names), strict=True)
+    layout = DeviceLayout(tuple(rods), tuple(rows), tuple(c or r for r, c in zip(rows, cols, strict=True)))
+    return spec, layout
