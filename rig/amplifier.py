@@ -15,6 +15,7 @@ voltage can never become the safe state by accident.
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from collections.abc import Sequence
@@ -186,17 +187,19 @@ def _table(src: str, where: str, raw: Any, supply: float) -> ChannelCalibration:
     volts = _get(raw, "volts", f"{src}: {where}", "a list of measured port volts (V)", (list,))
     if len(counts) < 2 or len(counts) != len(volts):
         raise ConfigError(
-            f"{src}: {where}.counts and .volts must have the same length >= 2, got {len(counts)} and {len(volts)}"
+            f"{src}: {where}.counts and .volts must have the same length >= 2, got {len(counts)} and "
+            f"{len(volts)}"
         )
     for c in counts:
         if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c <= FULL_COUNT:
             raise ConfigError(f"{src}: {where}.counts has {c!r}; expected ints in 0..{FULL_COUNT}")
-    if any(b <= a for a, b in zip(counts[:-1], counts[1:], strict=True)):
+    if any(b <= a for a, b in itertools.pairwise(counts)):
         raise ConfigError(f"{src}: {where}.counts must be strictly increasing, got {counts}")
     for v in volts:
         if not _finite(v) or not -0.5 <= v <= supply + 0.5:
             raise ConfigError(
-                f"{src}: {where}.volts has {v!r}; expected finite volts in [-0.5, {supply + 0.5}] (supply {supply} V)"
+                f"{src}: {where}.volts has {v!r}; expected finite volts in [-0.5, {supply + 0.5}] "
+                f"(supply {supply} V)"
             )
     d = np.diff(np.asarray(volts, dtype=float))
     if not (np.all(d < 0) or np.all(d > 0)):
@@ -210,10 +213,14 @@ def parse_config(data: dict[str, Any], source: str) -> RigConfig:
     known = {"pca9685", "amplifier", "safe", "default", "channel"}
     unknown = sorted(set(data) - known)
     if unknown:
-        raise ConfigError(f"{src}: unknown section [{unknown[0]}]; expected one of {', '.join(sorted(known))}")
+        raise ConfigError(f"{src}: unknown section [{unknown[0]}]; expected one of "
+                          f"{', '.join(sorted(known))}")
     chip = data.get("pca9685", {})
-    addresses = _get(chip, "addresses", f"{src}: pca9685", "a list of 7-bit chip addresses, e.g. [0x40, 0x41]", (list,))
-    if not addresses or any(isinstance(a, bool) or not isinstance(a, int) or not 0x03 <= a <= 0x77 for a in addresses):
+    addresses = _get(chip, "addresses", f"{src}: pca9685",
+                     "a list of 7-bit chip addresses, e.g. [0x40, 0x41]", (list,))
+    bad_address = any(isinstance(a, bool) or not isinstance(a, int) or not 0x03 <= a <= 0x77
+                      for a in addresses)
+    if not addresses or bad_address:
         raise ConfigError(f"{src}: pca9685.addresses = {addresses!r}; expected 7-bit addresses in 0x03..0x77")
     if len(set(addresses)) != len(addresses):
         raise ConfigError(f"{src}: pca9685.addresses = {addresses!r}; expected distinct addresses")
@@ -226,14 +233,17 @@ def parse_config(data: dict[str, Any], source: str) -> RigConfig:
     if not isinstance(invert, bool):
         raise ConfigError(f"{src}: pca9685.invert = {invert!r}; expected true or false")
     amp = data.get("amplifier", {})
-    supply = _get(amp, "supply_volts", f"{src}: amplifier", "the stage's supply voltage V_ex in V", (int, float))
+    supply = _get(amp, "supply_volts", f"{src}: amplifier", "the stage's supply voltage V_ex in V",
+                  (int, float))
     if not _finite(supply) or supply <= 0:
         raise ConfigError(f"{src}: amplifier.supply_volts = {supply!r}; expected a positive number of volts")
     safe = data.get("safe", {})
-    safe_count = _get(safe, "count", f"{src}: safe", f"the safe-state duty count (int 0..{FULL_COUNT})", (int,))
+    safe_count = _get(safe, "count", f"{src}: safe", f"the safe-state duty count (int "
+                                                     f"0..{FULL_COUNT})", (int,))
     if not 0 <= safe_count <= FULL_COUNT:
         raise ConfigError(f"{src}: safe.count = {safe_count!r}; expected an int in 0..{FULL_COUNT}")
-    safe_max = _get(safe, "max_volts", f"{src}: safe", "the most port volts allowed in the safe state", (int, float))
+    safe_max = _get(safe, "max_volts", f"{src}: safe", "the most port volts allowed in the safe "
+                                                       "state", (int, float))
     if not _finite(safe_max) or safe_max < 0:
         raise ConfigError(f"{src}: safe.max_volts = {safe_max!r}; expected volts >= 0")
     default = _table(src, "default", data.get("default"), float(supply))
@@ -251,11 +261,13 @@ def parse_config(data: dict[str, Any], source: str) -> RigConfig:
         if "safe_count" in raw:
             sc = raw["safe_count"]
             if isinstance(sc, bool) or not isinstance(sc, int) or not 0 <= sc <= FULL_COUNT:
-                raise ConfigError(f"{src}: channel.{key}.safe_count = {sc!r}; expected an int in 0..{FULL_COUNT}")
+                raise ConfigError(f"{src}: channel.{key}.safe_count = {sc!r}; expected an int in "
+                                  f"0..{FULL_COUNT}")
             safe_counts[ch] = sc
         extra = sorted(set(raw) - {"counts", "volts", "safe_count"})
         if extra:
-            raise ConfigError(f"{src}: channel.{key}.{extra[0]} is unknown; expected counts, volts, safe_count")
+            raise ConfigError(f"{src}: channel.{key}.{extra[0]} is unknown; expected counts, volts, "
+                              "safe_count")
     for ch in range(n):
         cal, sc = channels[ch], safe_counts[ch]
         where = f"channel.{ch}.safe_count" if sc != safe_count else "safe.count"
@@ -268,7 +280,8 @@ def parse_config(data: dict[str, Any], source: str) -> RigConfig:
         if abs(v) > safe_max + _VOLT_EPS:
             raise ConfigError(
                 f"{src}: {where} = {sc} gives {v:.3g} V on channel {ch}; expected at most "
-                f"safe.max_volts = {safe_max} V (with the inverting stage the safe count is the one that gives 0 V)"
+                f"safe.max_volts = {safe_max} V (with the inverting stage the safe count is the one "
+                "that gives 0 V)"
             )
     return RigConfig(src, tuple(addresses), float(frequency), invert, float(supply), float(safe_max),
                      tuple(channels), tuple(safe_counts))

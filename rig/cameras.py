@@ -45,7 +45,7 @@ class StereoSource(Protocol):
 class VideoCaptureLike(Protocol):
     """The part of :class:`cv2.VideoCapture` used here."""
 
-    def isOpened(self) -> bool: ...  # noqa: N802 (OpenCV's name)
+    def isOpened(self) -> bool: ...
 
     def grab(self) -> bool: ...
 
@@ -89,7 +89,9 @@ def _to_rgb(image: Any, which: str) -> NDArray[np.uint8]:
     raise DeviceError(f"{which} camera returned an image of shape {image.shape}, expected (H, W, 3)")
 
 
-def open_capture(spec: CameraSpec, factory: Callable[[Any], VideoCaptureLike] = cv2.VideoCapture) -> VideoCaptureLike:
+def open_capture(
+    spec: CameraSpec, factory: Callable[[Any], VideoCaptureLike] = cv2.VideoCapture
+) -> VideoCaptureLike:
     """Open one camera and request its settings; DeviceError if it does not open."""
     cap = factory(spec.source)
     if not cap.isOpened():

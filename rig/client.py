@@ -98,7 +98,8 @@ class RigClient:
         try:
             sock = self._connect(self.address, self.options.connect_timeout_s)
         except OSError as exc:
-            raise DeviceError(f"rig link: cannot connect to {self.address[0]}:{self.address[1]} ({exc})") from None
+            raise DeviceError(f"rig link: cannot connect to {self.address[0]}:{self.address[1]} "
+                              f"({exc})") from None
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             sock.settimeout(self.options.timeout_s)
@@ -166,7 +167,8 @@ class RigClient:
         if bad.size:
             p = int(bad[0])
             raise LimitError(
-                f"volts: port {p} = {v[p]:.4g} V is outside the rig's calibrated range [{lo[p]:.4g}, {hi[p]:.4g}] V"
+                f"volts: port {p} = {v[p]:.4g} V is outside the rig's calibrated range [{lo[p]:.4g}, "
+                f"{hi[p]:.4g}] V"
             )
         return v
 

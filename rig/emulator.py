@@ -185,15 +185,19 @@ class EmulatedI2C:
     Addresses without a chip NACK (``OSError`` ENXIO), like the real adapter.
     """
 
-    def __init__(self, addresses: Iterable[int] = (0x40,), clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, addresses: Iterable[int] = (0x40,), clock: Callable[[], float] = time.monotonic
+    ) -> None:
         self.chips: dict[int, Pca9685Model] = {}
         for a in addresses:
             if not 0x03 <= a <= 0x77 or a in self.chips:
-                raise ConfigError(f"emulated i2c: chip addresses must be distinct 7-bit addresses, got 0x{a:02x}")
+                raise ConfigError(f"emulated i2c: chip addresses must be distinct 7-bit addresses, got "
+                                  f"0x{a:02x}")
             self.chips[a] = Pca9685Model(clock)
         self.lock = threading.Lock()
         self._fds: dict[int, int | None] = {}  # fd -> address set by I2C_SLAVE
         self.n_transfers = 0  # I2C_RDWR / I2C_SMBUS ioctls served
+        self.on_change: Callable[[EmulatedI2C], None] | None = None  # called after each write transfer
 
     def smbus(self) -> smbus2.SMBus:
         """A new :class:`smbus2.SMBus` on this emulated bus."""
@@ -258,6 +262,7 @@ class EmulatedI2C:
                 return 0
             if request == _smbus2_impl.I2C_RDWR:
                 self.n_transfers += 1
+                wrote = False
                 for i in range(arg.nmsgs):
                     msg = arg.msgs[i]
                     if msg.flags & _smbus2_impl.I2C_M_RD:
@@ -265,17 +270,22 @@ class EmulatedI2C:
                         ctypes.memmove(msg.buf, out, len(out))
                     else:
                         self._message(msg.addr, None, ctypes.string_at(msg.buf, msg.len))
-                return 0
-            if request == _smbus2_impl.I2C_SMBUS:
+                        wrote = True
+            elif request == _smbus2_impl.I2C_SMBUS:
                 self.n_transfers += 1
-                return self._smbus(fd, arg)
-        raise OSError(errno.ENOTTY, f"emulated i2c: unsupported ioctl 0x{request:04x}")
+                self._smbus(fd, arg)
+                wrote = arg.read_write == _smbus2_impl.I2C_SMBUS_WRITE
+            else:
+                raise OSError(errno.ENOTTY, f"emulated i2c: unsupported ioctl 0x{request:04x}")
+        if wrote and self.on_change is not None:
+            self.on_change(self)
+        return 0
 
     def _smbus(self, fd: int, arg: Any) -> int:
         address = self._fds.get(fd)
         if address is None:
             raise OSError(errno.EINVAL, "emulated i2c: I2C_SLAVE not set")
-        data = arg.data.contents if arg.data else None
+        data: Any = arg.data.contents if arg.data else None
         cmd, size = arg.command, arg.size
         read = arg.read_write == _smbus2_impl.I2C_SMBUS_READ
         if size == _smbus2_impl.I2C_SMBUS_QUICK:
@@ -327,5 +337,5 @@ def _dispatch_ioctl(fd: int, request: int, arg: Any = 0, *rest: Any) -> Any:
 
 def _install_dispatcher() -> None:
     """Replace ``smbus2.smbus2.ioctl`` (idempotent); other descriptors reach the real ioctl."""
-    if _smbus2_impl.ioctl is not _dispatch_ioctl:
-        _smbus2_impl.ioctl = _dispatch_ioctl
+    if getattr(_smbus2_impl, "ioctl", None) is not _dispatch_ioctl:
+        setattr(_smbus2_impl, "ioctl", _dispatch_ioctl)  # noqa: B010 (module attribute, untyped)

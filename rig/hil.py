@@ -138,7 +138,9 @@ def open_hil(
     if plant.n_ports != sample.n_ports:
         raise ConfigError(f"hil: plant has {plant.n_ports} ports, sample {sample_name} has {sample.n_ports}")
     lim = limits or plant.limits
-    matrix = build_network(sample).current_matrix if current_matrix_ma_per_v is None else current_matrix_ma_per_v
+    matrix = current_matrix_ma_per_v
+    if matrix is None:
+        matrix = build_network(sample).current_matrix
     amplifier = load_config(calibration).mapping(sample.n_ports)
     server = start_server(sample_name, watchdog_ms=watchdog_ms, calibration=calibration, limits=lim,
                           ready_timeout_s=ready_timeout_s)

@@ -159,14 +159,16 @@ class PCA9685:
         try:
             self._bus.i2c_rdwr(out, back)
         except OSError as exc:
-            raise DeviceError(f"pca9685 0x{self.address:02x}: read of register 0x{register:02x} failed: {exc}") from exc
+            raise DeviceError(f"pca9685 0x{self.address:02x}: read of register 0x{register:02x} failed: "
+                              f"{exc}") from exc
         return bytes(back)
 
     def _write(self, register: int, data: bytes) -> None:
         try:
             self._bus.i2c_rdwr(i2c_msg.write(self.address, bytes((register,)) + data))
         except OSError as exc:
-            raise DeviceError(f"pca9685 0x{self.address:02x}: write to register 0x{register:02x} failed: {exc}") from exc
+            raise DeviceError(f"pca9685 0x{self.address:02x}: write to register 0x{register:02x} "
+                              f"failed: {exc}") from exc
 
     def read_register(self, register: int) -> int:
         """One register byte."""

@@ -56,7 +56,7 @@ class RecordingPlant:
         return v.copy()
 
     def capture(self) -> Frame:
-        level = int(round(255 * float(np.mean(self.volts)) / max(self._limits.max_volts, 1e-9)))
+        level = round(255 * float(np.mean(self.volts)) / max(self._limits.max_volts, 1e-9))
         image = np.full(self.shape, min(max(level, 0), 255), dtype=np.uint8)
         t = self._clock()
         return Frame(image, image.copy(), self.volts.copy(), t, t)

@@ -20,18 +20,25 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
+import os
 import signal
 import socket
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 from control.backend import Limits
 from control.errors import DeviceError, LimitError, MetatwinError
 from rig import protocol
 from rig.actuator import Actuator
 from rig.protocol import ProtocolError
+
+if TYPE_CHECKING:
+    from rig.emulator import EmulatedI2C
 
 MAX_CONNECTIONS = 16
 MAX_SESSION_CHARS = 64
@@ -109,7 +116,8 @@ class RigServer:
         version, role, session = msg.get("version"), msg.get("role"), msg.get("session", "")
         if version != protocol.VERSION:
             conn.close_after = True
-            raise ProtocolError(f"protocol version {version!r} not supported; this server speaks {protocol.VERSION}")
+            raise ProtocolError(f"protocol version {version!r} not supported; this server speaks "
+                                f"{protocol.VERSION}")
         if role not in protocol.ROLES:
             raise ProtocolError(f"'role' must be one of {', '.join(protocol.ROLES)}, got {role!r}")
         if not isinstance(session, str) or len(session) > MAX_SESSION_CHARS:
@@ -161,8 +169,9 @@ class RigServer:
             self._feed_watchdog()
         if kind == "ping":
             mine = conn is self.controller
+            holding = mine and self.last_counts is not None and self.actuator.counts == self.last_counts
             return {"type": "pong", "seq": self.last_seq if mine else None, "safe": self.actuator.is_safe,
-                    "holding": mine and self.last_counts is not None and self.actuator.counts == self.last_counts}
+                    "holding": holding}
         if kind == "status":
             counts = self.actuator.read_counts()
             return {"type": "status", "seq": self.last_seq, "safe": self.actuator.is_safe,
@@ -266,13 +275,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--watchdog-ms", type=float, default=1000.0, metavar="N",
                         help="drive the safe state when the controller is silent this long (default 1000)")
     parser.add_argument("--emulate", action="store_true", help="emulated PCA9685 chips instead of /dev/i2c-1")
-    parser.add_argument("--sample", default="4x4", help="sample preset: port count and current limits (default 4x4)")
+    parser.add_argument("--sample", default="4x4", help="sample preset: port count and current limits "
+                                                        "(default 4x4)")
     parser.add_argument("--calibration", default=None, metavar="FILE",
                         help="rig calibration TOML (default: rig/calibration.toml shipped with metatwin)")
-    parser.add_argument("--i2c-bus", type=int, default=1, metavar="N", help="I2C bus number (default 1: /dev/i2c-1)")
+    parser.add_argument("--state-file", default=None, metavar="PATH",
+                        help="with --emulate: rewrite this JSON file with the emulated chips' state "
+                             "after every I2C write (for tests and monitoring)")
+    parser.add_argument("--i2c-bus", type=int, default=1, metavar="N",
+                        help="I2C bus number (default 1: /dev/i2c-1)")
     parser.add_argument("--min-volts", type=float, default=Limits.min_volts, help="lowest port volts (V)")
     parser.add_argument("--max-volts", type=float, default=Limits.max_volts, help="highest port volts (V)")
-    parser.add_argument("--max-current-ma", type=float, default=Limits.max_current_ma, help="beam current limit (mA)")
+    parser.add_argument("--max-current-ma", type=float, default=Limits.max_current_ma,
+                        help="beam current limit (mA)")
 
 
 def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None) -> int:
@@ -294,10 +309,15 @@ def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None)
     config = load_config(args.calibration)
     chips = config.chips_for(sample.n_ports)
     emulator = EmulatedI2C(chips) if args.emulate else None
+    if args.state_file is not None:
+        if emulator is None:
+            raise ConfigError("--state-file needs --emulate (it reports the emulated chips' state)")
+        emulator.on_change = _state_writer(Path(args.state_file))
     try:
         bus = emulator.smbus() if emulator is not None else smbus2.SMBus(args.i2c_bus)
     except OSError as exc:
-        raise DeviceError(f"cannot open /dev/i2c-{args.i2c_bus}: {exc.strerror}; use --emulate without hardware") from None
+        raise DeviceError(f"cannot open /dev/i2c-{args.i2c_bus}: {exc.strerror}; use --emulate without "
+                          "hardware") from None
     try:
         with Actuator(bus, config, sample.n_ports, limits, network.current_matrix) as actuator:
             server = RigServer(actuator, sample_name=sample.name, port_names=sample.port_names,
@@ -309,6 +329,20 @@ def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None)
         if emulator is not None:
             emulator.close()
     return 0
+
+
+def _state_writer(path: Path) -> Callable[[EmulatedI2C], None]:
+    """A callback that rewrites ``path`` atomically: ``{"channels": [...], "outputs": [...],
+    "t_s": monotonic time}`` (channel counts as programmed, output-pin duties)."""
+    tmp = path.with_name(path.name + ".tmp")
+
+    def write(bus: EmulatedI2C) -> None:
+        channels = [c for chip in bus.chips.values() for c in chip.channel_counts()]
+        outputs = [c for chip in bus.chips.values() for c in chip.output_counts()]
+        tmp.write_text(json.dumps({"channels": channels, "outputs": outputs, "t_s": time.monotonic()}))
+        os.replace(tmp, path)
+
+    return write
 
 
 async def _main(server: RigServer, host: str, port: int, announce: Callable[[str], None]) -> None:

@@ -70,7 +70,7 @@ def server_command(
     watchdog_ms: float = 1000.0,
     emulate: bool = True,
     calibration: str | None = None,
-    limits: Limits = Limits(),
+    limits: Limits = Limits(),  # noqa: B008 (frozen dataclass)
     python: str = sys.executable,
 ) -> list[str]:
     """The argv of a server process."""
@@ -91,7 +91,7 @@ def start_server(
     watchdog_ms: float = 1000.0,
     emulate: bool = True,
     calibration: str | None = None,
-    limits: Limits = Limits(),
+    limits: Limits = Limits(),  # noqa: B008 (frozen dataclass)
     stderr: IO[Any] | int | None = None,
     ready_timeout_s: float = 30.0,
     extra_args: Sequence[str] = (),
