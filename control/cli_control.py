@@ -1,9 +1,83 @@
-"""Subcommands of this package (filled in by its issue)."""
+"""Subcommands of ``control``: ``metatwin run`` and the ``metatwin bench`` group.
+
+``metatwin run SCENARIO [--backend twin|hil|rig] [--rig HOST:PORT] [--out DIR] [--json]
+[--set key=value ...]`` runs every controller of a scenario and prints the table (or, with
+``--json``, the summary) and the path of the run's ``.rrd``. ``metatwin bench control|twin|vision|rig
+[--json]`` prints each part's benchmark figures; the parts other than control are imported only
+when asked for.
+"""
 
 from __future__ import annotations
 
 import argparse
+import importlib
+import json
+import sys
+
+from control.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Add this package's subcommands to the ``metatwin`` parser."""
+    run = sub.add_parser("run", help="run a scenario: model, experiment, hybrid and broyden loops")
+    run.add_argument("scenario", help="scenario TOML file (see scenarios/)")
+    run.add_argument("--backend", default="twin", choices=("twin", "hil", "rig"),
+                     help="what to drive (default: twin)")
+    run.add_argument("--rig", default="", metavar="HOST:PORT", help="rig server address (--backend rig)")
+    run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<scenario>-<time>)")
+    run.add_argument("--json", action="store_true", help="print the JSON summary instead of the table")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scenario key, e.g. --set target.shape=saddle (repeatable)")
+    run.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    run.set_defaults(func=_run)
+
+    bench = sub.add_parser("bench", help="benchmarks of each part")
+    bsub = bench.add_subparsers(dest="part", required=True)
+    for part, help_text in (("control", "model-driven inverse time; --loops: loops to converge"),
+                            ("twin", "twin settling and rendering"),
+                            ("vision", "stereo measurement"),
+                            ("rig", "rig link round trip and HIL overhead")):
+        p = bsub.add_parser(part, help=help_text)
+        p.add_argument("--json", action="store_true", help="print JSON")
+        if part == "control":
+            p.add_argument("--loops", action="store_true",
+                           help="also run every scenario on the twin (ground truth; minutes)")
+            p.add_argument("--scenarios", default="scenarios", help="folder of scenarios for --loops")
+        p.set_defaults(func=_bench)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from control.report import format_table
+    from control.run import run_scenario
+    from control.scenario import load_scenario
+    from twin.overrides import parse_assignments
+
+    scn = load_scenario(args.scenario, parse_assignments(args.set))
+    out = run_scenario(scn, backend=args.backend, rig_address=args.rig,
+                       out_dir=Path(args.out) if args.out else None,
+                       progress=None if args.quiet else sys.stderr)
+    if args.json:
+        print(json.dumps({**out.summary, "rrd": str(out.rrd)}, indent=1))
+    else:
+        print(format_table(out.summary["controllers"]))
+        print(f"recording: {out.rrd}")
+    return 0
+
+
+BENCH_MODULES = {"control": "control.bench", "twin": "twin.bench", "vision": "control.vision.bench",
+                 "rig": "rig.bench"}
+
+
+def _bench(args: argparse.Namespace) -> int:
+    module_name = BENCH_MODULES[args.part]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ConfigError(f"bench {args.part}: {module_name} is not available yet ({exc})") from None
+    if args.part == "control":
+        return int(module.main(args.json, loops=args.loops, scenarios=args.scenarios))
+    if not hasattr(module, "main"):
+        raise ConfigError(f"bench {args.part}: {module_name} has no main(json) entry point")
+    return int(module.main(args.json))

@@ -1,0 +1,129 @@
+"""The experiment-driven (self-evolving) loop of the paper, and the hybrid start.
+
+SciPy's SLSQP minimises the *measured* loss ``f(V)``: every value it asks for is one evaluation on
+the plant (project, apply, settle, capture, measure). Its Jacobian is a 3-point (central)
+finite difference taken on the plant, 2P measured evaluations per iteration, with a step
+``fd_step_v`` (default 0.05 V) far above the 12-bit quantisation (0.0015 V) and large enough for
+the change in shape to stand out of the measurement noise. At a bound the pair is shifted inside
+(``[hi - 2h, hi]``), so the count stays 2P. With the line-search point, one iteration costs
+2P + 1 evaluations (33 for a 4x4), as in the paper's supplementary note.
+
+Stopping rule (paper, Methods): ``f <= stop_fraction * f(0)`` at a point SLSQP chose, with
+``f(0) = sum (u*/L)^2`` the loss of the flat, unactuated surface, or ``max_iterations`` Jacobians.
+The answer is the best measured iterate. The hybrid is the same loop started from the
+model-driven voltages.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.optimize as so
+from numpy.typing import NDArray
+
+from control.errors import ConfigError
+from control.evaluate import Evaluation, MeasuredPlant
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """``max_iterations`` SLSQP iterations (Jacobians); stop at ``stop_fraction * f(0)``;
+    finite-difference step ``fd_step_v`` (V)."""
+
+    max_iterations: int = 15
+    stop_fraction: float = 0.005
+    fd_step_v: float = 0.05
+
+    def __post_init__(self) -> None:
+        if self.max_iterations < 1:
+            raise ConfigError(f"experiment.max_iterations must be >= 1, got {self.max_iterations}")
+        if not 0.0 < self.stop_fraction < 1.0:
+            raise ConfigError(f"experiment.stop_fraction must be in (0, 1), got {self.stop_fraction}")
+        if not 0.0 < self.fd_step_v <= 0.5:
+            raise ConfigError(f"experiment.fd_step_v must be in (0, 0.5] V, got {self.fd_step_v}")
+
+
+@dataclass(frozen=True)
+class LoopResult:
+    """What one controller reached: the best measured ``final`` evaluation and its costs."""
+
+    controller: str
+    final: Evaluation
+    iterations: int
+    evaluations: int
+    wall_s: float
+    stop_reason: str
+
+
+class _Stop(Exception):
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+
+
+def flat_loss(target_mm: NDArray[np.float64], length_mm: float) -> float:
+    """``f(0) = sum (u*_i / L)^2``: the loss of the flat surface (no voltage difference, no force)."""
+    return float(np.sum((np.asarray(target_mm) / length_mm) ** 2))
+
+
+def central_pair(x: NDArray[np.float64], j: int, h: float, lo: float, hi: float
+                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The two probe points for port ``j``: ``x -+ h e_j``, shifted inside ``[lo, hi]``."""
+    a, b = x.copy(), x.copy()
+    left, right = x[j] - h, x[j] + h
+    if right > hi:
+        left, right = hi - 2 * h, hi
+    elif left < lo:
+        left, right = lo, lo + 2 * h
+    a[j], b[j] = left, right
+    return a, b
+
+
+def run_experiment(plant: MeasuredPlant, x0: NDArray[np.float64], config: ExperimentConfig,
+                   *, controller: str = "experiment") -> LoopResult:
+    """SLSQP on measured losses from ``x0`` (P,) (V) until the stopping rule; see module doc."""
+    t0 = time.perf_counter()
+    fs = plant.feasible
+    f_stop = config.stop_fraction * flat_loss(plant.target_mm, plant.length_mm)
+    n_jac = 0
+    cache: dict[bytes, Evaluation] = {}
+
+    def at(x: NDArray[np.float64]) -> Evaluation:
+        key = np.asarray(x, dtype=float).tobytes()
+        if key not in cache:
+            ev = plant.evaluate(x, kind="iterate")
+            cache[key] = ev
+            if ev.loss <= f_stop:
+                raise _Stop(f"f = {ev.loss:.3g} <= {config.stop_fraction} f(0)")
+        return cache[key]
+
+    def fun(x: NDArray[np.float64]) -> float:
+        return at(x).loss
+
+    def jac(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        nonlocal n_jac
+        if n_jac >= config.max_iterations:
+            raise _Stop(f"{config.max_iterations} iterations")
+        n_jac += 1
+        grad = np.empty(x.size)
+        for j in range(x.size):
+            a, b = central_pair(np.asarray(x, dtype=float), j, config.fd_step_v, fs.lower_v, fs.upper_v)
+            ea = plant.evaluate(a, kind="probe")
+            eb = plant.evaluate(b, kind="probe")
+            dv = eb.applied_v[j] - ea.applied_v[j]
+            grad[j] = (eb.loss - ea.loss) / dv if abs(dv) > 1e-9 else 0.0
+        return grad
+
+    reason = ""
+    try:
+        at(fs.project(np.asarray(x0, dtype=float)))
+        res = so.minimize(fun, fs.project(np.asarray(x0, dtype=float)), jac=jac, method="SLSQP",
+                          bounds=fs.bounds(), constraints=fs.slsqp_constraints(),
+                          options={"maxiter": config.max_iterations + 1, "ftol": 1e-12 * max(f_stop, 1e-12)})
+        reason = f"SLSQP: {res.message}"
+    except _Stop as stop:
+        reason = stop.reason
+    return LoopResult(controller, plant.best("iterate"), n_jac, plant.n_evaluations,
+                      time.perf_counter() - t0, reason)

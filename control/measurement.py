@@ -1,0 +1,76 @@
+"""How a loop turns a captured frame into node displacements: an injected ``measure(frame)``.
+
+A measure callable returns a :class:`Reading`-like value with ``dz_mm`` (K,) and ``valid`` (K,)
+(bool). Nodes that are not valid are never used: the loss leaves them out and the run reports them.
+
+Two sources:
+
+- ``"vision"`` (default for twin, hil and rig): the stereo pipeline of ``control.vision``, against a
+  flat reference frame captured after a reset (as the paper measures heights).
+- ``"truth"``: the twin's ground truth ``frame.truth_dz_mm``, for quick rehearsals and tests; a rig
+  frame has none and is refused.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.backend import Backend, Frame
+from control.errors import ConfigError, DeviceError
+
+SOURCES = ("vision", "truth")
+
+
+class ReadingLike(Protocol):
+    @property
+    def dz_mm(self) -> NDArray[np.float64]: ...
+
+    @property
+    def valid(self) -> NDArray[np.bool_]: ...
+
+
+@dataclass(frozen=True)
+class Reading:
+    """Node displacements ``dz_mm`` (K,) (mm, +z out of plane) and which are ``valid`` (K,)."""
+
+    dz_mm: NDArray[np.float64]
+    valid: NDArray[np.bool_]
+
+
+Measure = Callable[[Frame], ReadingLike]
+
+
+def truth_measure(frame: Frame) -> Reading:
+    """Ground truth of a twin frame (every node valid)."""
+    if frame.truth_dz_mm is None:
+        raise DeviceError("measurement.source = 'truth' needs a twin frame; this backend gives no truth")
+    dz = np.asarray(frame.truth_dz_mm, dtype=float)
+    return Reading(dz, np.ones(dz.shape, dtype=bool))
+
+
+def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path) -> Measure:
+    """A stereo measure against a flat reference: resets ``backend``, captures the reference frame,
+    and returns ``measure(frame)`` built on ``control.vision``."""
+    try:
+        from control.vision.calibration import load_calibration
+        from control.vision.measure import make_reference, measure
+    except ImportError as exc:
+        raise ConfigError(
+            f"measurement.source = 'vision' needs control.vision ({exc}); use measurement.source = 'truth'"
+        ) from None
+    cal = load_calibration(calibration_path)
+    backend.reset()
+    flat = backend.capture()
+    ref = make_reference(flat.left, flat.right, cal, sample)
+
+    def _measure(frame: Frame) -> ReadingLike:
+        m = measure(frame.left, frame.right, cal, ref, sample)
+        return Reading(np.asarray(m.dz_mm, dtype=float), np.asarray(m.valid, dtype=bool))
+
+    return _measure

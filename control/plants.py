@@ -1,0 +1,135 @@
+"""Opening what a scenario runs on: the plant (twin, HIL twin or rig), the unperturbed reference
+twin the model is identified on, the measure callable and the feasible set.
+
+The perturbation of a scenario goes to the plant only. The reference twin has the same field
+strength and model but the sample centred (no dx, dy, dtheta), no added mass and no cut: the
+model-driven process must not know about the perturbation. Backends are imported lazily, so a rig
+run never loads MuJoCo.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from control.backend import Backend, Limits
+from control.errors import ConfigError
+from control.feasible import FeasibleSet, feasible_set
+from control.measurement import Measure, truth_measure
+from control.scenario import Scenario
+from twin.actuation.network import build_network
+from twin.samples import Sample, get_sample
+
+BACKENDS = ("twin", "hil", "rig")
+
+
+def limits_of(scn: Scenario) -> Limits:
+    lim = scn.limits
+    return Limits(lim.min_volts, lim.max_volts, lim.max_current_ma)
+
+
+def scenario_feasible_set(scn: Scenario) -> FeasibleSet:
+    """Bounds and current limit on the intact network and, with cut beams, on the cut one too."""
+    sample = get_sample(scn.sample)
+    mats = [build_network(sample).current_matrix]
+    if scn.perturbation.cut:
+        mats.append(build_network(sample, cut=scn.perturbation.cut).current_matrix)
+    return feasible_set(limits_of(scn), mats, scn.limits.current_margin)
+
+
+def _camera(scn: Scenario, sample: Sample) -> Any:
+    from twin.cameras import camera_for
+
+    return camera_for(sample, {f"camera.{k}": str(v) for k, v in scn.camera})
+
+
+def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
+    """The twin of the scenario's sample, with (plant) or without (reference) its perturbation."""
+    try:
+        from twin.actuation.field import FieldSpec
+        from twin.backend import open_twin
+        from twin.perturb import Perturbation
+    except ImportError as exc:
+        raise ConfigError(f"backend 'twin' is not available ({exc})") from None
+    sample = get_sample(scn.sample)
+    f = scn.field
+    pose = (f.dx_mm, f.dy_mm, f.dtheta_deg) if perturbed else (0.0, 0.0, 0.0)
+    field = FieldSpec(tesla=f.tesla, angle_deg=f.angle_deg, model=f.model,
+                      dx_mm=pose[0], dy_mm=pose[1], dtheta_deg=pose[2])
+    p = scn.perturbation
+    pert = Perturbation(mass_mg=p.mass_mg, mass_beam=p.mass_beam, mass_at=p.mass_at, cut=p.cut) \
+        if perturbed else Perturbation()
+    return open_twin(sample, field=field, perturbation=pert, camera=_camera(scn, sample), seed=scn.seed)
+
+
+def open_plant(scn: Scenario, backend: str, rig_address: str = "") -> Backend:
+    """The plant the loops drive: ``twin``, ``hil`` (the twin behind the emulated rig) or ``rig``."""
+    if backend == "twin":
+        return open_twin_for(scn, perturbed=True)
+    sample = get_sample(scn.sample)
+    cut_matrix = build_network(sample, cut=scn.perturbation.cut).current_matrix
+    if backend == "hil":
+        try:
+            from rig.hil import open_hil
+        except ImportError as exc:
+            raise ConfigError(f"backend 'hil' is not available ({exc})") from None
+        twin = open_twin_for(scn, perturbed=True)
+        return open_hil(twin, scn.sample, limits=limits_of(scn), current_matrix_ma_per_v=cut_matrix,
+                        **dict(scn.hil))
+    if backend == "rig":
+        if not rig_address:
+            raise ConfigError("--backend rig needs --rig HOST:PORT")
+        try:
+            from rig.backend import open_rig
+        except ImportError as exc:
+            raise ConfigError(f"backend 'rig' is not available ({exc})") from None
+        opts = dict(scn.hil)
+        cameras = opts.pop("cameras", "")
+        if not cameras:
+            raise ConfigError(f"{scn.path}: key 'hil.cameras' is empty; allowed: a camera replay folder "
+                              "for --backend rig")
+        return open_rig(rig_address, scn.sample, str(cameras), limits=limits_of(scn),
+                        current_matrix_ma_per_v=cut_matrix, **opts)
+    raise ConfigError(f"--backend: unknown '{backend}'; choose one of: {', '.join(BACKENDS)}")
+
+
+def calibration_for(scn: Scenario, backend: str, out_dir: Path) -> Path:
+    """The stereo calibration file the run uses, copied or written into ``out_dir``.
+
+    A path in ``measurement.calibration`` is used as given; on the twin and HIL, an empty one means
+    the ideal calibration of the twin's cameras (from their known geometry).
+    """
+    dest = out_dir / "calibration.yml"
+    try:
+        from control.vision.calibration import load_calibration, save_calibration
+    except ImportError as exc:
+        raise ConfigError(f"measurement.source = 'vision' needs control.vision ({exc})") from None
+    if scn.measurement.calibration:
+        cal = load_calibration(scn.measurement.calibration)
+    elif backend in ("twin", "hil"):
+        from control.vision.twin_source import ideal_calibration
+
+        cal = ideal_calibration(_camera(scn, get_sample(scn.sample)))
+    else:
+        raise ConfigError(f"{scn.path}: key 'measurement.calibration' is empty; allowed: a calibration "
+                          "file (metatwin vision calibrate) for --backend rig")
+    save_calibration(dest, cal)
+    return dest
+
+
+def make_measure(scn: Scenario, reference: Backend, calibration: Path | None) -> Measure:
+    """The run's ``measure(frame)``: ground truth, or the stereo pipeline against a flat reference
+    frame captured on ``reference`` (the unperturbed twin, or the rig itself after a reset)."""
+    if scn.measurement.source == "truth":
+        return truth_measure
+    from control.measurement import vision_measure
+
+    if calibration is None:
+        raise ConfigError("measurement.source = 'vision' needs a calibration")
+    return vision_measure(reference, get_sample(scn.sample), calibration)
+
+
+def zero_volts(scn: Scenario) -> np.ndarray:
+    return np.zeros(get_sample(scn.sample).n_ports)

@@ -1,0 +1,205 @@
+"""``metatwin run``: one scenario, every controller in turn on the same plant, one table, one run folder.
+
+Order of a run: open the plant and (twin, HIL) the unperturbed reference twin; obtain the model C
+(loaded from ``model.file`` or identified on the reference, never on the perturbed plant); solve
+the model-driven inverse once; then, each after a reset of the plant, run the controllers:
+
+- ``model``: apply the model-driven voltages, measure once (1 evaluation);
+- ``experiment``: the paper's measured SLSQP from 0 V (the flat surface);
+- ``hybrid``: the same loop from the model-driven voltages;
+- ``broyden``: the model-seeded, Broyden-corrected loop from the model-driven voltages.
+
+The run folder holds ``run.rrd`` (streamed as it goes), ``scenario.json`` (resolved),
+``coupling.json``, ``calibration.yml`` (when the stereo pipeline measures) and ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from control.backend import Backend, Frame
+from control.broyden import run_broyden
+from control.coupling import LinearModel, identify, load_model, save_model
+from control.evaluate import Evaluation, MeasuredPlant
+from control.experiment import LoopResult, run_experiment
+from control.feasible import FeasibleSet
+from control.inverse import InverseResult, solve_inverse
+from control.log import RunLog
+from control.measurement import Measure, truth_measure
+from control.report import shape_error
+from control.scenario import Scenario
+from control.targets import file_target, shape_target, target_summary
+from twin.samples import Sample, get_sample
+
+
+@dataclass(frozen=True)
+class RunOutput:
+    folder: Path
+    rrd: Path
+    summary: dict[str, Any]
+
+
+def scenario_target(scn: Scenario, sample: Sample) -> np.ndarray:
+    """(K,) target node displacements (mm) of the scenario."""
+    if scn.target.file:
+        return file_target(sample, scn.target.file)
+    return shape_target(sample, scn.target.shape, scn.target.amplitude)
+
+
+class Progress:
+    """One line per controller-chosen evaluation on ``stream`` (stderr by default)."""
+
+    def __init__(self, stream: TextIO | None) -> None:
+        self.stream = stream
+
+    def __call__(self, controller: str, ev: Evaluation, frame: Frame) -> None:
+        if self.stream is None or ev.kind != "iterate":
+            return
+        note = f", {ev.n_invalid} invalid" if ev.n_invalid else ""
+        print(f"[{controller}] evaluation {ev.index + 1}: f = {ev.loss:.3g}, max |e| = "
+              f"{100 * ev.max_abs_error:.2f}% L, RMS {100 * ev.rms_error:.2f}%{note} ({ev.t_s:.1f} s)",
+              file=self.stream, flush=True)
+
+
+def get_model(scn: Scenario, reference: Backend, measure: Measure, feasible: FeasibleSet,
+              sample: Sample, rng: np.random.Generator) -> LinearModel:
+    """Load ``model.file`` or identify C on ``reference`` (the unperturbed plant)."""
+    if scn.model.file:
+        return load_model(scn.model.file, sample.name)
+    reference.reset()
+    ident = MeasuredPlant(reference, measure, feasible, np.zeros(sample.n_nodes), sample.length_mm,
+                          name="identify")
+    return identify(ident, feasible, sample.name, scn.model.method, rng=rng,
+                    step_v=scn.model.step_v, n_probes=scn.model.n_probes)
+
+
+def run_controller(name: str, plant: MeasuredPlant, scn: Scenario, model: LinearModel,
+                   inverse: InverseResult) -> LoopResult:
+    """One controller on a freshly reset plant."""
+    if name == "model":
+        t0 = time.perf_counter()
+        ev = plant.evaluate(inverse.volts)
+        return LoopResult("model", ev, inverse.iterations, 1, inverse.wall_s + time.perf_counter() - t0,
+                          inverse.message)
+    if name == "experiment":
+        return run_experiment(plant, np.zeros(model.n_ports), scn.experiment)
+    if name == "hybrid":
+        return run_experiment(plant, inverse.volts, scn.experiment, controller="hybrid")
+    return run_broyden(plant, model, inverse.volts, scn.broyden)
+
+
+def result_row(res: LoopResult, sample: Sample, target: np.ndarray) -> dict[str, Any]:
+    """The table row and its error reports (measured, and true where the backend knows it)."""
+    ev = res.final
+    row: dict[str, Any] = {
+        "controller": res.controller, "iterations": res.iterations, "evaluations": res.evaluations,
+        "max_abs_error": ev.max_abs_error, "rms_error": ev.rms_error, "wall_s": res.wall_s,
+        "loss": ev.loss, "stop_reason": res.stop_reason, "volts": ev.applied_v.tolist(),
+        "invalid_nodes": [sample.node_names[i] for i in np.flatnonzero(~ev.valid)],
+    }
+    try:
+        row["measured"] = shape_error(sample, ev.dz_mm, ev.valid, target).summary()
+        if ev.truth_dz_mm is not None:
+            true = shape_error(sample, ev.truth_dz_mm, np.ones(sample.n_nodes, dtype=bool), target)
+            row["truth"] = true.summary()
+            row["true_max_abs_error"] = true.max_abs_error
+            row["true_rms_error"] = true.rms_error
+    except Exception as exc:  # the report is an addition; the row stands without it
+        row["report_error"] = f"{type(exc).__name__}: {exc}"
+    return row
+
+
+def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "", out_dir: Path | None = None,
+                 progress: TextIO | None = sys.stderr, plant: Backend | None = None,
+                 reference: Backend | None = None) -> RunOutput:
+    """Run every controller of ``scn`` on ``backend``; write the run folder; return the summary.
+
+    ``plant``/``reference`` inject ready backends (tests, notebooks) instead of opening ``backend``;
+    the caller then owns them (the run closes neither).
+    """
+    from control.plants import calibration_for, make_measure, open_plant, open_twin_for, scenario_feasible_set
+
+    sample = get_sample(scn.sample)
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
+    folder = Path(out_dir) if out_dir is not None else Path("runs") / f"{scn.name}-{stamp}"
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "scenario.json").write_text(json.dumps(scn.to_dict(), indent=1))
+    feasible = scenario_feasible_set(scn)
+    target = scenario_target(scn, sample)
+    rng = np.random.default_rng(scn.seed)
+    log = RunLog(folder / "run.rrd", sample, scn.controllers, feasible.current_matrix_ma_per_v[: len(sample.beams)],
+                 recording_name=f"{scn.name} on {backend}")
+    summary: dict[str, Any] = {"scenario": scn.name, "backend": backend, "sample": sample.name,
+                               "target": target_summary(target, sample.length_mm), "controllers": []}
+    try:
+        with _Borrowed(plant) if plant is not None else open_plant(scn, backend, rig_address) as plant_backend:
+            if reference is None:
+                reference = open_twin_for(scn, perturbed=False) if backend in ("twin", "hil") else plant_backend
+                owned = reference is not plant_backend
+            else:
+                owned = False
+            try:
+                cal = calibration_for(scn, backend, folder) if "vision" in (
+                    scn.measurement.source, scn.model.source) else None
+                measure = make_measure(scn, reference, cal)
+                model_measure = truth_measure if scn.model.source == "truth" else measure
+                log.text(f"scenario {scn.name} on {backend}: {scn.description}")
+                model = get_model(scn, reference, model_measure, feasible, sample, rng)
+            finally:
+                if owned:
+                    reference.close()
+            save_model(model, folder / "coupling.json")
+            log.text(model.describe())
+            inverse = solve_inverse(model, target, sample.length_mm, feasible)
+            log.text(f"model-driven inverse: {inverse.message} ({1e3 * inverse.wall_s:.2f} ms)")
+            summary["model"] = {"description": model.describe(), "rank": model.rank(),
+                                "condition": model.condition(), "inverse_s": inverse.wall_s,
+                                "predicted_max_abs_error": inverse.max_abs_error,
+                                "reachable": inverse.reachable, "message": inverse.message}
+            sink = _Sinks(log, Progress(progress))
+            for name in scn.controllers:
+                plant_backend.reset()
+                log.target(name, target)
+                log.text(f"{name}: start", name)
+                mp = MeasuredPlant(plant_backend, measure, feasible, target, sample.length_mm,
+                                   name=name, sink=sink)
+                res = run_controller(name, mp, scn, model, inverse)
+                row = result_row(res, sample, target)
+                summary["controllers"].append(row)
+                log.text(f"{name}: {res.stop_reason}; {res.evaluations} evaluations, max |e| "
+                         f"{100 * row['max_abs_error']:.2f}% L", name)
+                (folder / "summary.json").write_text(json.dumps(summary, indent=1))
+    finally:
+        log.close()
+    (folder / "summary.json").write_text(json.dumps(summary, indent=1))
+    return RunOutput(folder, folder / "run.rrd", summary)
+
+
+class _Sinks:
+    def __init__(self, *sinks: Any) -> None:
+        self.sinks = sinks
+
+    def __call__(self, controller: str, ev: Evaluation, frame: Frame) -> None:
+        for s in self.sinks:
+            s(controller, ev, frame)
+
+
+class _Borrowed:
+    """A caller's backend used as a context manager without closing it."""
+
+    def __init__(self, backend: Backend) -> None:
+        self.backend = backend
+
+    def __enter__(self) -> Backend:
+        return self.backend
+
+    def __exit__(self, *exc: object) -> None:
+        return None

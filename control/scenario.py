@@ -1,0 +1,215 @@
+"""Scenarios: one TOML file per experiment, parsed here (and only here) into a frozen :class:`Scenario`.
+
+``load_scenario(path, overrides)`` reads the file with tomllib, applies ``--set key=value``
+overrides (values read as TOML literals, else strings) and checks every section. Any error is one
+line naming the file, the key, the bad value and what is allowed. The layout::
+
+    name = "4x4_magnet_shift"        # default: the file's stem
+    description = "..."
+    sample = "4x4"                   # a preset of twin.samples
+    seed = 0
+    controllers = ["model", "experiment", "hybrid", "broyden"]
+    [field]        tesla, angle_deg, model ("uniform" | "magnet"), dx_mm, dy_mm, dtheta_deg
+    [perturbation] mass_mg, mass_beam, mass_at, cut = ["row1.2"]   (the plant only)
+    [target]       shape, amplitude (fraction of L) | file (node displacements, .json/.csv)
+    [model]        method ("lsq" | "central"), n_probes, step_v, source ("truth" | "vision"), file
+    [measurement]  source ("vision" | "truth"), calibration (path)
+    [limits]       min_volts, max_volts, max_current_ma, current_margin
+    [experiment]   max_iterations, stop_fraction, fd_step_v
+    [broyden]      max_evaluations, stop_fraction, trust_v, min_trust_v, min_step_v
+    [camera]       overrides of twin.cameras.CameraSpec (passed through, checked by the twin)
+    [hil]          keyword options of rig.hil.open_hil
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from control.broyden import BroydenConfig
+from control.config import choice, literal, number, parse_section, set_dotted
+from control.errors import ConfigError
+from control.experiment import ExperimentConfig
+from control.targets import shape_names
+from twin.samples import PRESETS, get_sample
+
+CONTROLLERS = ("model", "experiment", "hybrid", "broyden")
+
+
+@dataclass(frozen=True)
+class TopConfig:
+    name: str = ""
+    description: str = ""
+    sample: str = choice("4x4", tuple(PRESETS))
+    seed: int = number(0, 0)
+    controllers: tuple[str, ...] = CONTROLLERS
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """The magnet: field (T) and its in-plane angle (deg); the sample's pose in it (mm, deg)."""
+
+    tesla: float = number(0.224, 0.0, 2.0)
+    angle_deg: float = number(45.0, -360.0, 360.0)
+    model: str = choice("uniform", ("uniform", "magnet"))
+    dx_mm: float = number(0.0, -50.0, 50.0)
+    dy_mm: float = number(0.0, -50.0, 50.0)
+    dtheta_deg: float = number(0.0, -180.0, 180.0)
+
+
+@dataclass(frozen=True)
+class PerturbationConfig:
+    """Applied to the plant only: an added mass (mg) on one beam at ``mass_at`` (0..1 of its
+    length), and beams cut open (names ``row<r>.<k>`` / ``col<c>.<k>``)."""
+
+    mass_mg: float = number(0.0, 0.0, 1000.0)
+    mass_beam: str = ""
+    mass_at: float = number(0.5, 0.0, 1.0)
+    cut: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    shape: str = choice("dome", shape_names())
+    amplitude: float = number(0.1, -0.5, 0.5)
+    file: str = ""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """How C is obtained: identified on the unperturbed plant (``method``, ``source``) or loaded."""
+
+    method: str = choice("lsq", ("lsq", "central"))
+    n_probes: int = number(0, 0, 10_000)
+    step_v: float = number(0.5, 0.001, 2.0)
+    source: str = choice("truth", ("truth", "vision"))
+    file: str = ""
+
+
+@dataclass(frozen=True)
+class MeasurementConfig:
+    source: str = choice("vision", ("vision", "truth"))
+    calibration: str = ""
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    min_volts: float = number(0.0, -10.0, 10.0)
+    max_volts: float = number(4.0, -10.0, 10.0)
+    max_current_ma: float = number(27.5, 0.001, 100.0)
+    current_margin: float = number(0.99, 0.5, 1.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A checked experiment. ``camera``/``hil`` are pass-through option tables."""
+
+    path: str
+    name: str
+    description: str
+    sample: str
+    seed: int
+    controllers: tuple[str, ...]
+    field: FieldConfig
+    perturbation: PerturbationConfig
+    target: TargetConfig
+    model: ModelConfig
+    measurement: MeasurementConfig
+    limits: LimitsConfig
+    experiment: ExperimentConfig
+    broyden: BroydenConfig
+    camera: tuple[tuple[str, Any], ...] = ()
+    hil: tuple[tuple[str, Any], ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved scenario (every default filled in), JSON-ready."""
+        out = dataclasses.asdict(self)
+        out["camera"] = dict(self.camera)
+        out["hil"] = dict(self.hil)
+        return out
+
+    @property
+    def perturbed(self) -> bool:
+        p = self.perturbation
+        f = self.field
+        return bool(p.mass_mg > 0 or p.cut or f.dx_mm or f.dy_mm or f.dtheta_deg)
+
+
+SECTIONS: dict[str, type] = {
+    "field": FieldConfig, "perturbation": PerturbationConfig, "target": TargetConfig,
+    "model": ModelConfig, "measurement": MeasurementConfig, "limits": LimitsConfig,
+    "experiment": ExperimentConfig, "broyden": BroydenConfig,
+}
+PASS_THROUGH = ("camera", "hil")
+
+
+def load_scenario(path: str | Path, overrides: dict[str, str] | None = None) -> Scenario:
+    """Read, override and check the scenario file ``path``; see the module doc for the layout."""
+    src = Path(path)
+    try:
+        raw = tomllib.loads(src.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{src}: no such scenario file") from None
+    except OSError as exc:
+        raise ConfigError(f"{src}: cannot read ({exc.strerror})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{src}: not valid TOML ({exc})") from None
+    source = str(src)
+    if overrides:
+        source = f"{src} (with --set)"
+        for key, text in overrides.items():
+            set_dotted(raw, key, literal(text), source)
+    return build_scenario(raw, source, src)
+
+
+def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
+    """Check the parsed tables ``raw`` (see :func:`load_scenario`)."""
+    top_keys = {f.name for f in dataclasses.fields(TopConfig)}
+    known = top_keys | set(SECTIONS) | set(PASS_THROUGH)
+    for key in raw:
+        if key not in known:
+            raise ConfigError(f"{source}: unknown key '{key}'; allowed keys are: {', '.join(sorted(known))}")
+    top = parse_section(TopConfig, {k: v for k, v in raw.items() if k in top_keys}, source, "")
+    for c in top.controllers:
+        if c not in CONTROLLERS:
+            raise ConfigError(f"{source}: key 'controllers' got '{c}'; allowed: {', '.join(CONTROLLERS)}")
+    sec = {name: parse_section(cls, raw.get(name, {}), source, name) for name, cls in SECTIONS.items()}
+    passthrough = {}
+    for name in PASS_THROUGH:
+        table = raw.get(name, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: '{name}' must be a table, got {table!r}")
+        passthrough[name] = tuple(sorted(table.items()))
+    sample = get_sample(top.sample)
+    beams = {b.name for b in sample.beams}
+    pert: PerturbationConfig = sec["perturbation"]
+    for key, names in (("perturbation.mass_beam", (pert.mass_beam,) if pert.mass_beam else ()),
+                       ("perturbation.cut", pert.cut)):
+        for n in names:
+            if n not in beams:
+                raise ConfigError(
+                    f"{source}: key '{key}' got '{n}'; allowed: a beam of sample {sample.name} "
+                    f"(row0.0..row{sample.n_rows - 1}.{sample.n_cols}, col0.0..col{sample.n_cols - 1}.{sample.n_rows})"
+                )
+    if pert.mass_mg > 0 and not pert.mass_beam:
+        raise ConfigError(f"{source}: key 'perturbation.mass_beam' is empty but mass_mg = {pert.mass_mg}; "
+                          "allowed: the name of the loaded beam")
+    lim: LimitsConfig = sec["limits"]
+    if lim.min_volts >= lim.max_volts:
+        raise ConfigError(f"{source}: key 'limits.max_volts' got {lim.max_volts}; allowed: above "
+                          f"limits.min_volts = {lim.min_volts}")
+    tgt: TargetConfig = sec["target"]
+    if tgt.file:
+        tgt = dataclasses.replace(tgt, file=str((path.parent / tgt.file) if not Path(tgt.file).is_absolute()
+                                               else Path(tgt.file)))
+    mdl: ModelConfig = sec["model"]
+    if mdl.file and not Path(mdl.file).is_absolute():
+        mdl = dataclasses.replace(mdl, file=str(path.parent / mdl.file))
+    return Scenario(
+        str(path), top.name or path.stem, top.description, top.sample, top.seed, top.controllers,
+        sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
+        passthrough["camera"], passthrough["hil"],
+    )
