@@ -147,7 +147,11 @@ def _element_terms(
         + ka[:, :, None] * cvec[:, None, :]
         + aka[:, None, None] * cvec[:, :, None] * cvec[:, None, :]
     )
-    g = (np.eye(3)[None] - nvec[:, :, None] * nvec[:, None, :]) / lc[:, None, None] * axial[:, None, None]
+    # geometric stiffness of the chord: tension only (a compressed chord's negative term would make
+    # the tangent indefinite; leaving it out keeps every Newton step a descent step and changes
+    # only the convergence rate, never the equilibrium, since the gradient is exact)
+    tension = np.maximum(axial, 0.0)
+    g = (np.eye(3)[None] - nvec[:, :, None] * nvec[:, None, :]) / lc[:, None, None] * tension[:, None, None]
     hess[:, 0:3, 0:3] += g
     hess[:, 6:9, 6:9] += g
     hess[:, 0:3, 6:9] -= g
@@ -220,15 +224,14 @@ def solve_static(
         e0 = float(energy_e.sum())
         alpha = 1.0
         slope = float(grad @ dq)
-        big = float(np.abs(dq).max()) > 1e-3  # line search only far from the solution
-        for _ in range(20 if big else 0):
-            if total(q + alpha * dq) <= e0 + 1e-4 * alpha * min(slope, 0.0) + 1e-18 * abs(e0):
+        big = float(np.abs(dq).max()) > 1e-4  # line search only far from the solution
+        for _ in range(30 if big else 0):
+            if total(q + alpha * dq) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
                 break
             alpha *= 0.5
         q = q + alpha * dq
-        step = float(np.abs(alpha * dq[red.node_dof.ravel()]).max()) if red.node_dof.size else 0.0
-        step = max(step, float(np.abs(alpha * dq).max()) if alpha < 1 else step)
-        if step < tol_mm and alpha == 1.0:
+        step = float(np.abs(dq[red.node_dof.ravel()]).max()) if red.node_dof.size else 0.0
+        if step < tol_mm:
             return StaticResult(q, it, step, res)
     raise DeviceError(
         f"static solve did not converge in {max_iter} Newton iterations (last step {step:.3g} mm)"

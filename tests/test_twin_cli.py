@@ -1,0 +1,75 @@
+import json
+import subprocess
+import sys
+
+import mujoco
+import numpy as np
+import pytest
+
+from control.cli import main
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", "control.cli", *args], capture_output=True, text=True,
+                          timeout=300)
+
+
+def test_settle_json_keys(capsys):
+    volts = ",".join(["2.0"] * 4 + ["0"] * 8 + ["2.0"] * 4)
+    assert main(["settle", "--sample", "4x4", "--volts", volts, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert len(out["node_z_mm"]) == 16
+    assert out["max_current_mA"] <= 27.5
+    assert out["steps"] > 0 and out["wall_s"] > 0
+    assert max(out["node_z_mm"]) > 0.5  # rows W->E and columns N->S lift the surface
+
+
+def test_settle_overrides_change_the_answer(capsys):
+    volts = ",".join(["1.0"] * 4 + ["0"] * 8 + ["1.0"] * 4)
+    main(["settle", "--volts", volts, "--json"])
+    base = np.array(json.loads(capsys.readouterr().out)["node_z_mm"])
+    main(["settle", "--volts", volts, "--json", "--set", "field.tesla=0.3", "--set", "pi.young_gpa=3.0",
+          "--set", "pi.thickness_um=8.0"])
+    other = np.array(json.loads(capsys.readouterr().out)["node_z_mm"])
+    assert np.abs(base - other).max() > 1e-3
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["settle", "--volts", "1,2"], "expected 16 port voltages"),
+        (["settle", "--volts", ",".join(["nan"] + ["0"] * 15)], "finite"),
+        (["settle", "--sample", "5x5"], "unknown sample '5x5'"),
+        (["settle", "--set", "pi.colour=3"], "unknown key 'pi.colour'"),
+        (["settle", "--set", "pi.young_gpa=abc"], "pi.young_gpa"),
+        (["settle", "--volts", ",".join(["4"] + ["0"] * 15) + ",", "--set", "au.width_um=60"], "mA limit"),
+        (["network", "--volts", "x"], "--volts"),
+    ],
+)
+def test_bad_input_one_line_error_exit_2(args, needle):
+    res = _run(*args)
+    assert res.returncode == 2, res.stderr
+    lines = [ln for ln in res.stderr.strip().splitlines() if ln]
+    assert len(lines) == 1 and needle in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_network_json(capsys):
+    volts = ",".join(["1.0"] + ["0"] * 15)
+    assert main(["network", "--sample", "4x4", "--volts", volts, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [p["name"] for p in out["ports"]][:2] == ["W0", "W1"]
+    assert out["ports"][0]["volts"] == 1.0
+    assert len(out["nodes"]) == 16
+    beam = out["beams"][0]
+    assert {"from", "to", "resistance_ohm", "current_mA"} <= set(beam)
+    assert beam["from"] == "W0" and beam["to"] == "n0_0"
+    assert beam["current_mA"] > 0
+
+
+def test_export_loads_in_plain_mujoco(tmp_path, capsys):
+    out = tmp_path / "model.xml"
+    assert main(["export", "--sample", "2x2-nonlinear", "--out", str(out)]) == 0
+    model = mujoco.MjModel.from_xml_path(str(out))
+    names = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)}
+    assert {"left", "right"} <= names
