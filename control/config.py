@@ -29,7 +29,7 @@ def number(default: float | int, lo: float | None = None, hi: float | None = Non
 
 
 def _allowed(kind: Any, meta: Mapping[str, Any]) -> str:
-    if "choices" in meta and meta["choices"]:
+    if meta.get("choices"):
         return "one of: " + ", ".join(meta["choices"])
     lo, hi = meta.get("min"), meta.get("max")
     name = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(

@@ -81,6 +81,14 @@ def grid_triangles(n: int) -> NDArray[np.uint32]:
                            np.column_stack([a + 1, a + n + 1, a + n])]).astype(np.uint32)
 
 
+def surface_available() -> bool:
+    try:
+        from control.vision.surface import interpolate_surface  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 class RunLog:
     """The recording of one run; use as the evaluation sink (``log(controller, evaluation, frame)``).
 
@@ -96,12 +104,14 @@ class RunLog:
         self.current_matrix = np.asarray(current_matrix_ma_per_v, dtype=float)
         self.jpeg_quality = int(jpeg_quality)
         self.images_every = max(1, int(images_every))
-        self.surface = surface
+        self.surface = surface and surface_available()
         self.targets: dict[str, NDArray[np.float64]] = {}
         self.rec = rr.RecordingStream("metatwin", recording_id=None)
         self.rec.save(self.path, default_blueprint=blueprint(controllers))
         self.rec.send_recording_name(recording_name)
         self._triangles = grid_triangles(21)
+        if surface and not self.surface:
+            self.text("no surface mesh: control.vision.surface is not available", level="WARN")
 
     def text(self, message: str, controller: str = "", level: str = "INFO") -> None:
         self.rec.log(f"{controller}/events" if controller else "events", rr.TextLog(message, level=level))

@@ -119,16 +119,17 @@ def calibration_for(scn: Scenario, backend: str, out_dir: Path) -> Path:
     return dest
 
 
-def make_measure(scn: Scenario, reference: Backend, calibration: Path | None) -> Measure:
-    """The run's ``measure(frame)``: ground truth, or the stereo pipeline against a flat reference
-    frame captured on ``reference`` (the unperturbed twin, or the rig itself after a reset)."""
-    if scn.measurement.source == "truth":
+def make_measure(source: str, scn: Scenario, backend: Backend, calibration: Path | None) -> Measure:
+    """A ``measure(frame)`` for ``backend``: ground truth (``source = "truth"``), or the stereo
+    pipeline against a flat reference frame captured on ``backend`` after a reset (as the twin's
+    ground truth is relative to its own 0 V state)."""
+    if source == "truth":
         return truth_measure
     from control.measurement import vision_measure
 
     if calibration is None:
         raise ConfigError("measurement.source = 'vision' needs a calibration")
-    return vision_measure(reference, get_sample(scn.sample), calibration)
+    return vision_measure(backend, get_sample(scn.sample), calibration)
 
 
 def zero_volts(scn: Scenario) -> np.ndarray:

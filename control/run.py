@@ -33,7 +33,7 @@ from control.experiment import LoopResult, run_experiment
 from control.feasible import FeasibleSet
 from control.inverse import InverseResult, solve_inverse
 from control.log import RunLog
-from control.measurement import Measure, truth_measure
+from control.measurement import Measure
 from control.report import shape_error
 from control.scenario import Scenario
 from control.targets import file_target, shape_target, target_summary
@@ -149,8 +149,9 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
             try:
                 cal = calibration_for(scn, backend, folder) if "vision" in (
                     scn.measurement.source, scn.model.source) else None
-                measure = make_measure(scn, reference, cal)
-                model_measure = truth_measure if scn.model.source == "truth" else measure
+                measure = make_measure(scn.measurement.source, scn, plant_backend, cal)
+                model_measure = (measure if reference is plant_backend and scn.model.source == scn.measurement.source
+                                 else make_measure(scn.model.source, scn, reference, cal))
                 log.text(f"scenario {scn.name} on {backend}: {scn.description}")
                 model = get_model(scn, reference, model_measure, feasible, sample, rng)
             finally:

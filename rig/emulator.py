@@ -59,7 +59,7 @@ class Pca9685Model:
         self.running = False  # the PWM engine runs (awake and not waiting for a restart)
         self.woke_at_s = -1.0
         self.transactions = 0  # I2C messages addressed to this chip (writes and reads)
-        self.write_log: list[tuple[int, int]] = []  # (first register, n data bytes) per write message
+        self.write_log: list[bytes] = []  # every write message (register pointer + data bytes)
 
     # ----- bus side -------------------------------------------------------------------------
     def _advance(self) -> None:
@@ -76,7 +76,7 @@ class Pca9685Model:
         if not data:
             return
         self.pointer = data[0]
-        self.write_log.append((data[0], len(data) - 1))
+        self.write_log.append(bytes(data))
         touched_leds = False
         for byte in data[1:]:
             touched_leds |= self._write_register(self.pointer, byte)

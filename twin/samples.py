@@ -17,6 +17,7 @@ Topology and naming (used by every command and JSON output):
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -234,7 +235,7 @@ class Sample:
     def _chain(self, prefix: str, chain: list[str], axis: str) -> list[Beam]:
         return [
             Beam(f"{prefix}.{k}", a, b, self.point_mm(a), self.point_mm(b), axis)
-            for k, (a, b) in enumerate(zip(chain[:-1], chain[1:], strict=True))
+            for k, (a, b) in enumerate(itertools.pairwise(chain))
         ]
 
     def beam(self, name: str) -> Beam:
