@@ -110,11 +110,17 @@ class Actuator:
         v = check_limits(np.asarray(volts, dtype=float), self.limits, self.current_matrix, self.n_ports)
         return fit_counts(self.amp, self.amp.to_counts(v), self.limits, self.current_matrix)
 
-    def apply_counts(self, counts: list[int]) -> NDArray[np.float64]:
-        """Write planned ``counts`` to the chips; return the port volts (P,) they give (V)."""
+    def _write(self, counts: list[int]) -> None:
+        # until the read-back confirms it, the chips' state is unknown: neither safe nor `counts`
+        self.is_safe = False
+        self.counts = []
         self.chips.write(counts)
         self.counts = list(counts)
         self.is_safe = counts == self.safe_counts
+
+    def apply_counts(self, counts: list[int]) -> NDArray[np.float64]:
+        """Write planned ``counts`` to the chips; return the port volts (P,) they give (V)."""
+        self._write(list(counts))
         return self.amp.to_volts(counts)
 
     def apply(self, volts: NDArray[np.float64] | list[float]) -> NDArray[np.float64]:
@@ -123,9 +129,7 @@ class Actuator:
 
     def safe(self) -> NDArray[np.float64]:
         """Write the safe counts to every channel; return the safe port volts."""
-        self.chips.write(self.safe_counts)
-        self.counts = list(self.safe_counts)
-        self.is_safe = True
+        self._write(list(self.safe_counts))
         return self.amp.to_volts(self.safe_counts)
 
     def read_counts(self) -> list[int]:

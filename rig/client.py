@@ -10,6 +10,7 @@ network) and the calibrated range the server announced.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import socket
 import time
@@ -57,6 +58,10 @@ def _connect(address: tuple[str, int], timeout_s: float) -> socket.socket:
     return socket.create_connection(address, timeout=timeout_s)
 
 
+class _Incompatible(DeviceError):
+    """The server answered but cannot serve this controller (version, port count): not retried."""
+
+
 class RigClient:
     """A controller (or ``role="monitor"``) connection to a rig server at ``host:port``.
 
@@ -88,10 +93,11 @@ class RigClient:
         self._seq = itertools.count(1)
         self._sock: socket.socket | None = None
         self.welcome: dict[str, Any] = {}
-        self.reconnects = 0
+        self.reconnects = 0  # successful reconnections after the first connection
+        self.welcome_count = 0
         self.last_ack: Ack | None = None
         self._last_command: dict[str, Any] | None = None
-        self._open()
+        self._request(None)  # connect (with the same retries and backoff as every request)
 
     # ----- connection -----------------------------------------------------------------------
     def _open(self) -> None:
@@ -111,10 +117,13 @@ class RigClient:
             raise
         if reply.get("type") != "welcome":
             sock.close()
-            raise DeviceError(f"rig link: server refused hello: {reply.get('reason', reply)}")
+            reason = str(reply.get("reason", reply))[:200]
+            if reply.get("code") == "protocol":  # version or hello format: retrying cannot help
+                raise _Incompatible(f"rig link: server refused hello: {reason}")
+            raise DeviceError(f"rig link: server refused hello: {reason}")
         if reply.get("n_ports") != self.n_ports:
             sock.close()
-            raise DeviceError(
+            raise _Incompatible(
                 f"rig link: server drives {reply.get('n_ports')} ports ({reply.get('sample')}), "
                 f"this controller expects {self.n_ports}"
             )
@@ -126,8 +135,13 @@ class RigClient:
             self._sock.close()
             self._sock = None
 
-    def _request(self, message: dict[str, Any]) -> dict[str, Any]:
-        """Send ``message`` and return the reply, reconnecting and resending on link failures."""
+    def _request(self, message: dict[str, Any] | None) -> dict[str, Any]:
+        """Send ``message`` and return the reply, reconnecting and resending on link failures
+        (``None``: only make sure the link is open; returns the welcome).
+
+        Each attempt that fails (refused connection, timeout, closed link, bad frame) closes the
+        socket, waits ``backoff_s`` (doubling up to ``backoff_max_s``), reconnects and sends the
+        same message again - for ``set``/``safe`` with the same ``seq``."""
         delay = self.options.backoff_s
         last: Exception | None = None
         for attempt in range(self.options.retries + 1):
@@ -137,10 +151,16 @@ class RigClient:
             try:
                 if self._sock is None:
                     self._open()
-                    self.reconnects += attempt > 0
+                    self.reconnects += self.welcome_count > 0
+                    self.welcome_count += 1
                 assert self._sock is not None
+                if message is None:
+                    return self.welcome
                 protocol.send_message(self._sock, message)
                 reply = protocol.recv_message(self._sock)
+            except _Incompatible:
+                self._drop()
+                raise
             except (OSError, DeviceError) as exc:
                 last = exc
                 self._drop()
@@ -151,8 +171,9 @@ class RigClient:
                     raise LimitError(f"rig refused the command: {reason}")
                 raise DeviceError(f"rig refused {message.get('type')}: {reason} ({code})")
             return reply
+        what = "no answer" if message is not None else "cannot connect"
         raise DeviceError(
-            f"rig link: no answer from {self.address[0]}:{self.address[1]} after "
+            f"rig link: {what} from {self.address[0]}:{self.address[1]} after "
             f"{self.options.retries + 1} attempts ({last})"
         )
 
@@ -176,8 +197,20 @@ class RigClient:
         if reply.get("type") != "ack" or reply.get("seq") != seq:
             raise DeviceError(f"rig link: expected ack of seq {seq}, got {str(reply)[:120]}")
         outputs = reply.get("outputs")
-        ack = Ack(seq, np.asarray(reply["volts"], dtype=float), tuple(reply["counts"]),
-                  None if outputs is None else tuple(outputs), bool(reply.get("repeat")))
+        try:
+            volts = np.asarray(reply["volts"], dtype=float).reshape(-1)
+            counts = tuple(int(c) for c in reply["counts"])
+        except (KeyError, TypeError, ValueError):
+            raise DeviceError(f"rig link: malformed ack {str(reply)[:120]}") from None
+        try:  # what the server says it applied must itself be within the limits
+            check_limits(volts, self.limits, self.current_matrix, self.n_ports)
+        except LimitError as exc:
+            if self.role == "controller" and reply.get("type") == "ack" and counts:
+                with contextlib.suppress(DeviceError, LimitError):
+                    self._request({"type": "safe", "seq": next(self._seq)})
+            raise DeviceError(f"rig link: the server reports an applied state outside the limits ({exc}); "
+                              "safe state requested") from None
+        ack = Ack(seq, volts, counts, None if outputs is None else tuple(outputs), bool(reply.get("repeat")))
         self.last_ack = ack
         return ack
 

@@ -208,6 +208,7 @@ class EmulatedI2C:
         with _REGISTRY_LOCK:
             _REGISTRY[fd] = self
         self._fds[fd] = None
+        bus.funcs = getattr(bus, "_get_funcs")()  # noqa: B009 (as SMBus.open does: the I2C_FUNCS ioctl)
         return bus
 
     def close(self) -> None:

@@ -60,7 +60,7 @@ def decode(body: bytes) -> dict[str, Any]:
         message = json.loads(body.decode("utf-8"), parse_constant=_no_constants)
     except ProtocolError:
         raise
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:  # ValueError: JSON errors, huge ints
         raise ProtocolError(f"frame body is not UTF-8 JSON ({type(exc).__name__})") from None
     if not isinstance(message, dict):
         raise ProtocolError(f"message must be a JSON object, got {type(message).__name__}")
@@ -71,6 +71,7 @@ def decode(body: bytes) -> dict[str, Any]:
 
 
 def check_length(length: int) -> int:
+    """``length`` if it is a valid frame body length (1..MAX_FRAME_BYTES), else ProtocolError."""
     if not 0 < length <= MAX_FRAME_BYTES:
         raise ProtocolError(f"frame length {length} outside 1..{MAX_FRAME_BYTES} bytes")
     return length
@@ -136,7 +137,10 @@ def get_volts(message: dict[str, Any], n_ports: int) -> list[float]:
     for i, v in enumerate(volts):
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise ProtocolError(f"'volts'[{i}] must be a number, got {type(v).__name__}")
-        f = float(v)
+        try:
+            f = float(v)
+        except OverflowError:
+            raise ProtocolError(f"'volts'[{i}] is too large") from None
         if not math.isfinite(f):
             raise ProtocolError(f"'volts'[{i}] must be finite, got {v!r}")
         out.append(f)

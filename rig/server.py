@@ -114,7 +114,7 @@ class RigServer:
         if conn.role is not None:
             raise ProtocolError("hello was already received on this connection")
         version, role, session = msg.get("version"), msg.get("role"), msg.get("session", "")
-        if version != protocol.VERSION:
+        if isinstance(version, bool) or not isinstance(version, int) or version != protocol.VERSION:
             conn.close_after = True
             raise ProtocolError(f"protocol version {version!r} not supported; this server speaks "
                                 f"{protocol.VERSION}")
@@ -194,6 +194,7 @@ class RigServer:
         sock = writer.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            _keepalive(sock)  # a controller that vanished without a FIN still frees its slot
         peer = writer.get_extra_info("peername")
         conn = _Conn(peer=f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer))
         self.n_connections += 1
@@ -242,6 +243,13 @@ class RigServer:
             with contextlib.suppress(Exception):
                 await writer.wait_closed()
 
+    def describe_safe(self) -> str:
+        """One line: the configured safe state (counts and the port volts they give)."""
+        counts = sorted(set(self.actuator.safe_counts))
+        volts = self.actuator.amp.safe_volts()
+        return (f"safe state: count {'/'.join(map(str, counts))} on every channel -> "
+                f"{volts.min():.3f}..{volts.max():.3f} V on the ports")
+
     @staticmethod
     async def _send(writer: asyncio.StreamWriter, message: dict[str, Any]) -> None:
         writer.write(protocol.encode(message))  # one write per frame
@@ -250,11 +258,15 @@ class RigServer:
     async def serve(self, host: str, port: int, stop: asyncio.Event, announce: Callable[[str], None]) -> None:
         """Listen on ``host:port`` until ``stop`` is set; the safe state is written on the way out."""
         try:
-            server = await asyncio.start_server(self.handle, host, port, reuse_address=True)
+            try:
+                server = await asyncio.start_server(self.handle, host, port, reuse_address=True)
+            except OSError as exc:
+                raise DeviceError(f"cannot listen on {host}:{port} ({exc.strerror or exc})") from None
             bound = server.sockets[0].getsockname()
             announce(f"metatwin rig: listening on {bound[0]}:{bound[1]} ({self.sample_name}, "
                      f"{'emulated PCA9685' if self._outputs is not None else 'PCA9685 on i2c'}, "
                      f"watchdog {self.watchdog_s * 1e3:.0f} ms)")
+            self._log(f"metatwin rig: {self.describe_safe()}")
             async with server:
                 await stop.wait()
                 server.close()
@@ -331,15 +343,37 @@ def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None)
     return 0
 
 
+def _keepalive(sock: socket.socket, idle_s: int = 5, interval_s: int = 2, probes: int = 3) -> None:
+    """TCP keepalive (Linux options where available): a dead peer is detected in ~11 s."""
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_KEEPALIVE, 1)
+    for name, value in (("TCP_KEEPIDLE", idle_s), ("TCP_KEEPINTVL", interval_s), ("TCP_KEEPCNT", probes)):
+        if hasattr(socket, name):
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, getattr(socket, name), value)
+
+
+def emulator_state(bus: EmulatedI2C) -> dict[str, Any]:
+    """The emulated chips' state: ``channels`` (counts as programmed), ``outputs`` (output-pin
+    duties), ``chips`` (per address: MODE1, MODE2, PRE_SCALE, running) and ``t_s`` (monotonic s)."""
+    from rig import pca9685 as reg
+
+    with bus.lock:
+        return {
+            "channels": [c for chip in bus.chips.values() for c in chip.channel_counts()],
+            "outputs": [c for chip in bus.chips.values() for c in chip.output_counts()],
+            "chips": {f"0x{a:02x}": {"mode1": m.regs[reg.MODE1], "mode2": m.regs[reg.MODE2],
+                                     "prescale": m.regs[reg.PRE_SCALE], "running": m.running}
+                      for a, m in bus.chips.items()},
+            "t_s": time.monotonic(),
+        }
+
+
 def _state_writer(path: Path) -> Callable[[EmulatedI2C], None]:
-    """A callback that rewrites ``path`` atomically: ``{"channels": [...], "outputs": [...],
-    "t_s": monotonic time}`` (channel counts as programmed, output-pin duties)."""
+    """A callback that rewrites ``path`` atomically with :func:`emulator_state` (JSON)."""
     tmp = path.with_name(path.name + ".tmp")
 
     def write(bus: EmulatedI2C) -> None:
-        channels = [c for chip in bus.chips.values() for c in chip.channel_counts()]
-        outputs = [c for chip in bus.chips.values() for c in chip.output_counts()]
-        tmp.write_text(json.dumps({"channels": channels, "outputs": outputs, "t_s": time.monotonic()}))
+        tmp.write_text(json.dumps(emulator_state(bus)))
         os.replace(tmp, path)
 
     return write

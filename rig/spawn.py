@@ -7,6 +7,7 @@ SIGTERM (the server then writes the safe state) and kills it if it does not exit
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import selectors
@@ -16,6 +17,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
@@ -32,6 +34,18 @@ class ServerProcess:
     proc: subprocess.Popen[str]
     host: str
     port: int
+    state_file: Path | None = None
+
+    def state(self) -> dict[str, Any]:
+        """The emulated chips' state as the server last wrote it (see :func:`rig.server.emulator_state`)."""
+        if self.state_file is None:
+            raise DeviceError("rig server was started without a state file")
+        for _ in range(50):  # the file is replaced atomically; retry only a vanishing race on start-up
+            try:
+                return dict(json.loads(self.state_file.read_text()))
+            except (FileNotFoundError, json.JSONDecodeError):
+                time.sleep(0.01)
+        raise DeviceError(f"{self.state_file}: no readable rig state")
 
     @property
     def address(self) -> str:
@@ -94,11 +108,17 @@ def start_server(
     limits: Limits = Limits(),  # noqa: B008 (frozen dataclass)
     stderr: IO[Any] | int | None = None,
     ready_timeout_s: float = 30.0,
+    state_file: str | Path | None = None,
     extra_args: Sequence[str] = (),
 ) -> ServerProcess:
-    """Start a server on ``host`` (an ephemeral port) and wait until it listens."""
+    """Start a server on ``host`` (an ephemeral port) and wait until it listens.
+
+    ``state_file``: with ``emulate``, the server rewrites this JSON file after every I2C write
+    (read it with :meth:`ServerProcess.state`); ``stderr``: where the server's log lines go."""
     cmd = server_command(sample_name, host=host, watchdog_ms=watchdog_ms, emulate=emulate,
                          calibration=calibration, limits=limits) + list(extra_args)
+    if state_file is not None:
+        cmd += ["--state-file", str(state_file)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
     assert proc.stdout is not None
@@ -114,7 +134,8 @@ def start_server(
                 break
             m = _LISTENING.search(line)
             if m:
-                return ServerProcess(proc, m.group(1), int(m.group(2)))
+                return ServerProcess(proc, m.group(1), int(m.group(2)),
+                                     None if state_file is None else Path(state_file))
     code = proc.poll()
     if code is None:
         proc.kill()
