@@ -107,26 +107,34 @@ def apply_sensor(
     (``blur_px`` sigma), exposure scaling (white = ``exposure`` x full well), shot noise (variance =
     signal in electrons) plus read noise (``read_noise_e``), one normal draw per pixel shared by the
     three channels (luminance noise), smoothed by a Gaussian of ``noise_corr_px`` (demosaicing) and
-    renormalised to keep its variance, then quantised to 8 bits.
+    renormalised to keep its variance, then quantised to 8 bits (rounded, saturated).
+
+    The normal draws come from OpenCV's generator (4x faster than numpy's at 1280x720), seeded
+    for each frame from ``rng``, so a seeded ``rng`` gives the same frames.
     """
     if camera.clean:
         return ideal
-    img = ideal
+    img: Any = ideal
     if dmap is not None:
         img = cv2.remap(img, dmap[0], dmap[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    signal = img.astype(np.float32) * np.float32(camera.exposure * camera.full_well_e / 255.0)
-    if camera.blur_px > 0:
-        signal = cv2.GaussianBlur(signal, (0, 0), camera.blur_px)
+    e_per_level = np.float32(camera.full_well_e / 255.0)  # electrons per output grey level
+    if camera.blur_px > 0:  # blurred in 8 bits (4x faster; rounding is << the noise)
+        img = cv2.GaussianBlur(img, (0, 0), camera.blur_px)
+    level: Any = np.asarray(img, np.float32)
+    level *= np.float32(camera.exposure)  # grey levels of the exposed signal (white = 255 x exposure)
     h, w = img.shape[:2]
-    z = rng.standard_normal((h, w), dtype=np.float32)
+    z: Any = np.empty((h, w), np.float32)
+    cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+    cv2.randn(z, np.zeros(1), np.ones(1))
     if camera.noise_corr_px > 0:
         z = cv2.GaussianBlur(z, (0, 0), camera.noise_corr_px)
         z *= np.float32(_corr_gain(camera.noise_corr_px))
-    sigma = np.sqrt(signal + np.float32(camera.read_noise_e**2))
-    signal += sigma * z[:, :, None]
-    signal *= np.float32(255.0 / camera.full_well_e)
-    np.clip(signal, 0.0, 255.0, out=signal)
-    return np.rint(signal).astype(np.uint8)
+    # sigma (grey levels) = sqrt(signal_e + read_e^2) / (electrons per level)
+    sigma: Any = cv2.sqrt(level * e_per_level + np.float32(camera.read_noise_e**2))
+    sigma /= e_per_level
+    level += cv2.multiply(sigma, cv2.merge([z, z, z]))
+    _, level = cv2.threshold(level, 0.0, 0.0, cv2.THRESH_TOZERO)  # negatives -> 0
+    return np.asarray(cv2.convertScaleAbs(level), dtype=np.uint8)  # rounded, saturated at 255
 
 
 def _corr_gain(sigma_px: float) -> float:

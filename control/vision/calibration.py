@@ -59,6 +59,10 @@ class StereoCalibration:
     def baseline_mm(self) -> float:
         return float(np.linalg.norm(self.T))
 
+    def camera_centres_mm(self) -> NDArray[np.float64]:
+        """(2, 3) centres of the left and right cameras in left-camera coordinates (mm)."""
+        return np.vstack([np.zeros(3), (-self.R.T @ self.T.reshape(3)).reshape(3)])
+
     def projection_matrices(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(3, 4) projection matrices of the left and right cameras in left-camera coordinates."""
         p_l = self.K_left @ np.hstack([np.eye(3), np.zeros((3, 1))])
@@ -75,8 +79,9 @@ def calibrate_stereo(
 ) -> StereoCalibration:
     """Calibrate both cameras and their relative pose from (left, right) RGB image pairs
     (each (H, W, 3) uint8); ``distortion`` selects the free coefficients (``none``: all fixed at
-    zero), ``thorough`` the slower corner search for real photographs. Raises :class:`MetatwinError` naming the reason when the board is found
-    in too few pairs, or the RMS, coverage or pose spread is poor."""
+    zero), ``thorough`` the slower corner search for real photographs. Raises
+    :class:`MetatwinError` naming the reason when the board is found in too few pairs, or the RMS,
+    coverage or pose spread is poor."""
     lim = limits or CalibrationLimits()
     if distortion not in DISTORTION_MODELS:
         raise ConfigError(f"calibrate: distortion must be one of {', '.join(DISTORTION_MODELS)}, got {distortion!r}")
@@ -89,7 +94,8 @@ def calibrate_stereo(
     for k, (left, right) in enumerate(pairs):
         for name, img in (("left", left), ("right", right)):
             if (img.shape[1], img.shape[0]) != size:
-                raise ConfigError(f"calibrate: pair {k} {name} is {img.shape[1]}x{img.shape[0]}, expected {size[0]}x{size[1]}")
+                raise ConfigError(f"calibrate: pair {k} {name} is {img.shape[1]}x{img.shape[0]}, "
+                                  f"expected {size[0]}x{size[1]}")
         c_l = detect_corners(_gray(left), board, thorough)
         c_r = detect_corners(_gray(right), board, thorough)
         if c_l is not None and c_r is not None:
@@ -110,12 +116,12 @@ def calibrate_stereo(
         objs, pts_l, pts_r, k_l, d_l, k_r, d_r, size, flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit
     )
     cal = StereoCalibration(
-        K_left=np.asarray(k_l, float), D_left=_dist5(d_l), K_right=np.asarray(k_r, float),
-        D_right=_dist5(d_r), R=np.asarray(rot, float), T=np.asarray(t, float).reshape(3, 1),
+        K_left=np.asarray(k_l, float), D_left=_dist5(np.asarray(d_l, float)), K_right=np.asarray(k_r, float),
+        D_right=_dist5(np.asarray(d_r, float)), R=np.asarray(rot, float), T=np.asarray(t, float).reshape(3, 1),
         image_size=size, board=board, rms=float(rms), rms_left=float(rms_l), rms_right=float(rms_r),
         n_pairs=n, coverage_left=coverage(pts_l, size), coverage_right=coverage(pts_r, size),
     )
-    check_calibration(cal, lim, tilt_range_deg(rv_l))
+    check_calibration(cal, lim, tilt_range_deg([np.asarray(r, float) for r in rv_l]))
     return cal
 
 
@@ -249,4 +255,4 @@ def _dist5(d: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def _gray(img: Image) -> Image:
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), np.uint8) if img.ndim == 3 else img

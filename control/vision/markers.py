@@ -7,6 +7,7 @@ Pure functions of arrays; no file or camera I/O.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -17,12 +18,22 @@ from control.errors import MetatwinError
 Gray = NDArray[np.float32]
 
 
+class Centre(NamedTuple):
+    """A refined disc centre (x, y) px and its ``mass``: the sum of the centroid's weights (grey
+    levels x px²), which shrinks when part of the disc is hidden."""
+
+    x: float
+    y: float
+    mass: float
+
+
 @dataclass(frozen=True)
 class Blob:
-    """A bright marker candidate: centre (x, y) px, area (px²)."""
+    """A bright marker candidate: centre (x, y) px, area (px²), centroid mass (see :class:`Centre`)."""
 
     xy: tuple[float, float]
     area_px: float
+    mass: float = 0.0
 
     @property
     def radius_px(self) -> float:
@@ -36,41 +47,77 @@ def to_gray(img: NDArray[np.uint8]) -> Gray:
 
 
 def find_blobs(gray: Gray, count: int, view: str) -> list[Blob]:
-    """The ``count`` bright, compact blobs of an image (the markers of a reference frame).
+    """The ``count`` node markers of an image: bright compact discs on dark pads (reference frames).
 
-    Otsu threshold of the smoothed image, connected components, the ``count`` largest compact ones.
-    Raises :class:`MetatwinError` if fewer are found or the next one is marker-sized (ambiguous).
+    The smoothed image is thresholded at a few levels between its background (median) and its
+    bright end (99.95th percentile), 50% first. At each level a connected component is a marker
+    when it is compact and its surround (a ring from 1.35 to 1.9 radii) stays below the level:
+    that rejects the device's bright rods, highlights and noise. The first level that gives
+    ``count`` markers of similar size, with no further one of that size, wins; each centre is
+    refined with :func:`refine_centre`. Raises :class:`MetatwinError` saying what was found.
     """
-    smooth = cv2.GaussianBlur(gray, (0, 0), 1.0)
-    u8 = np.clip(smooth, 0, 255).astype(np.uint8)
-    _, mask = cv2.threshold(u8, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
-    blobs: list[tuple[float, int]] = []
-    for i in range(1, n):
-        x, y, w, h, area = (int(v) for v in stats[i])
-        if area < 6 or w > 3 * h or h > 3 * w or area < 0.45 * w * h:
-            continue
-        blobs.append((float(area), i))
-    blobs.sort(reverse=True)
-    if len(blobs) < count:
-        raise MetatwinError(f"reference {view} view: found {len(blobs)} marker blobs, expected {count}")
-    areas = np.array([a for a, _ in blobs])
-    median = float(np.median(areas[:count]))
-    if areas[count - 1] < 0.4 * median or (len(areas) > count and areas[count] > 0.4 * median):
-        raise MetatwinError(
-            f"reference {view} view: marker blobs are ambiguous (areas {areas[count - 1]:.0f} and "
-            f"{areas[min(count, len(areas) - 1)]:.0f} px² vs median {median:.0f}); clutter or occlusion?"
-        )
+    smooth = np.asarray(cv2.GaussianBlur(gray, (0, 0), 1.0), np.float32)
+    bg, top = (float(v) for v in np.percentile(smooth, (50.0, 99.95)))
+    if top - bg < 10.0:
+        raise MetatwinError(f"reference {view} view: no contrast (background {bg:.0f}, brightest {top:.0f} of 255)")
+    best: tuple[int, str] = (-1, "")
+    for frac in (0.5, 0.35, 0.65, 0.25, 0.8):
+        thr = bg + frac * (top - bg)
+        blobs = _marker_components(smooth, thr)
+        verdict = _select(blobs, count)
+        if isinstance(verdict, list):
+            out = []
+            for b in verdict:
+                c = refine_centre(gray, b.xy, b.radius_px)
+                if c is None:
+                    break
+                out.append(Blob((c.x, c.y), b.area_px, c.mass))
+            if len(out) == count:
+                return out
+            verdict = f"a marker at {b.xy[0]:.0f},{b.xy[1]:.0f} px has no clear centre"
+        if best[0] < 0 or abs(len(blobs) - count) < abs(best[0] - count):
+            best = (len(blobs), verdict)
+    raise MetatwinError(f"reference {view} view: expected {count} node markers, {best[1]}; clutter, occlusion "
+                        "or markers outside the view?")
+
+
+def _marker_components(smooth: Gray, thr: float) -> list[Blob]:
+    """Compact components above ``thr`` whose surround stays below it (centroid, area)."""
+    mask = (smooth > np.float32(thr)).astype(np.uint8)
+    n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    h, w = smooth.shape
     out = []
-    for area, i in blobs[:count]:
-        x, y, w, h, _ = (int(v) for v in stats[i])
-        guess = (x + (w - 1) / 2.0, y + (h - 1) / 2.0)
-        r = np.sqrt(area / np.pi)
-        xy = refine_centre(gray, guess, r)
-        if xy is None:
-            raise MetatwinError(f"reference {view} view: marker blob at {guess[0]:.0f},{guess[1]:.0f} px has no clear centre")
-        out.append(Blob(xy, area))
+    for i in range(1, n):
+        _, _, bw, bh, area = (int(v) for v in stats[i])
+        if area < 6 or bw > 2 * bh or bh > 2 * bw or area < 0.5 * bw * bh:
+            continue
+        r = float(np.sqrt(area / np.pi))
+        cx, cy = float(cents[i][0]), float(cents[i][1])
+        r_in, r_out = 1.35 * r + 1.0, 1.9 * r + 1.0
+        x0, x1 = int(cx - r_out), int(np.ceil(cx + r_out)) + 1
+        y0, y1 = int(cy - r_out), int(np.ceil(cy + r_out)) + 1
+        if x0 < 0 or y0 < 0 or x1 > w or y1 > h:
+            continue
+        ys, xs = np.mgrid[y0:y1, x0:x1]
+        d2 = (xs - cx) ** 2 + (ys - cy) ** 2
+        ring = smooth[y0:y1, x0:x1][(d2 >= r_in**2) & (d2 <= r_out**2)]
+        if ring.size and float(np.percentile(ring, 95)) < thr:
+            out.append(Blob((cx, cy), float(area)))
     return out
+
+
+def _select(blobs: list[Blob], count: int) -> list[Blob] | str:
+    """The ``count`` largest blobs if they are of one size and the next is clearly smaller, else why not."""
+    if len(blobs) < count:
+        return f"found {len(blobs)}"
+    ranked = sorted(blobs, key=lambda b: -b.area_px)
+    areas = np.array([b.area_px for b in ranked])
+    median = float(np.median(areas[:count]))
+    if areas[0] > 2.5 * median or areas[count - 1] < 0.4 * median:
+        return f"found {count} of unequal sizes ({areas[count - 1]:.0f} to {areas[0]:.0f} px²)"
+    if len(areas) > count and areas[count] > 0.4 * median:
+        return f"found {len(areas)} of marker size ({areas[count]:.0f} px² vs median {median:.0f})"
+    return ranked[:count]
 
 
 def order_grid(points: NDArray[np.float64], n_rows: int, n_cols: int, view: str) -> NDArray[np.int64]:
@@ -81,7 +128,7 @@ def order_grid(points: NDArray[np.float64], n_rows: int, n_cols: int, view: str)
     if len(points) != k:
         raise MetatwinError(f"reference {view} view: {len(points)} markers for a {n_rows}x{n_cols} grid")
     by_y = np.argsort(-points[:, 1], kind="stable")
-    order = []
+    order: list[int] = []
     for r in range(n_rows):
         row = by_y[r * n_cols : (r + 1) * n_cols]
         order.extend(row[np.argsort(points[row, 0], kind="stable")])
@@ -100,29 +147,44 @@ def order_grid(points: NDArray[np.float64], n_rows: int, n_cols: int, view: str)
     return idx
 
 
-def refine_centre(gray: Gray, xy: tuple[float, float], radius_px: float, iterations: int = 3) -> tuple[float, float] | None:
-    """Sub-pixel centre of the bright disc near ``xy``: centroid of intensity above the midpoint
-    between the window's dark level (20th percentile) and bright level (95th), recentred
-    ``iterations`` times. Returns None if the window leaves the image or holds no contrast."""
+def refine_centre(
+    gray: Gray, xy: tuple[float, float], radius_px: float, iterations: int = 4
+) -> Centre | None:
+    """Sub-pixel centre of the bright disc near ``xy``: intensity-weighted centroid in a circle of
+    1.5 radii + 1.5 px around the current estimate, recentred ``iterations`` times.
+
+    Weights are the intensity above a floor 10% of the way from the window's dark level (10th
+    percentile) to its bright level (90th), so edge pixels count in proportion to their
+    brightness (no thresholding, which would lock the estimate to the pixel grid) while the dark
+    pad's noise is left out. Returns None if the window leaves the image, holds no contrast (a
+    bright level less than 10 grey levels above the dark one), or the estimate runs off.
+    """
     h, w = gray.shape
-    half = int(np.ceil(1.6 * radius_px)) + 2
-    cx, cy = xy
+    rw = 1.5 * radius_px + 1.5
+    half = int(np.ceil(rw)) + 1
+    cx, cy = float(xy[0]), float(xy[1])
+    x_start, y_start = cx, cy
     for _ in range(iterations):
         x0, y0 = round(cx) - half, round(cy) - half
         if x0 < 0 or y0 < 0 or x0 + 2 * half + 1 > w or y0 + 2 * half + 1 > h:
             return None
         patch = gray[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1]
-        lo, hi = np.percentile(patch, (20, 95))
+        xs = np.arange(x0, x0 + 2 * half + 1, dtype=np.float64) - cx
+        ys = np.arange(y0, y0 + 2 * half + 1, dtype=np.float64) - cy
+        inside = (xs[None, :] ** 2 + ys[:, None] ** 2) <= rw * rw
+        vals = patch[inside]
+        lo, hi = np.percentile(vals, (10, 90))
         if hi - lo < 10.0:
             return None
-        wgt = np.clip(patch - np.float32(0.5 * (lo + hi)), 0.0, None)
+        wgt = np.where(inside, np.clip(patch - np.float32(lo + 0.1 * (hi - lo)), 0.0, None), 0.0)
         total = float(wgt.sum())
         if total <= 0:
             return None
-        ys, xs = np.mgrid[0 : 2 * half + 1, 0 : 2 * half + 1]
-        cx = x0 + float((wgt * xs).sum()) / total
-        cy = y0 + float((wgt * ys).sum()) / total
-    return cx, cy
+        cx += float((wgt.sum(axis=0) * xs).sum()) / total
+        cy += float((wgt.sum(axis=1) * ys).sum()) / total
+        if np.hypot(cx - x_start, cy - y_start) > 2.0 * radius_px + 2.0:
+            return None
+    return Centre(cx, cy, total)
 
 
 def cut_template(gray: Gray, xy: tuple[float, float], radius_px: float) -> Gray:
@@ -134,10 +196,11 @@ def cut_template(gray: Gray, xy: tuple[float, float], radius_px: float) -> Gray:
 
 @dataclass(frozen=True)
 class Candidate:
-    """A template match: sub-pixel centre ``xy`` (px) and its NCC ``score``."""
+    """A template match: sub-pixel centre ``xy`` (px), its NCC ``score`` and centroid ``mass``."""
 
     xy: tuple[float, float]
     score: float
+    mass: float = 0.0
 
 
 def search_segment(
@@ -179,10 +242,10 @@ def search_segment(
     for sc, centre in raw:
         if len(out) == max_candidates:
             break
-        xy = refine_centre(gray, (float(centre[0]), float(centre[1])), radius_px)
-        if xy is None or any(np.hypot(xy[0] - c.xy[0], xy[1] - c.xy[1]) < 2 * radius_px for c in out):
+        c = refine_centre(gray, (float(centre[0]), float(centre[1])), radius_px)
+        if c is None or any(np.hypot(c.x - o.xy[0], c.y - o.xy[1]) < 2 * radius_px for o in out):
             continue
-        out.append(Candidate(xy, sc))
+        out.append(Candidate((c.x, c.y), sc, c.mass))
     return out, best
 
 

@@ -43,13 +43,16 @@ class MeasureParams:
     min_score: float = 0.5  # normalised cross-correlation a match must reach
     max_residual_px: float = 1.0  # reprojection residual above which a node is inconsistent
     max_grid_scale_error: float = 0.03  # reference grid size vs the sample's, relative
+    pad_over_disc: float = 2.3  # side of a marker's dark pad / its disc's diameter (twin markers)
+    min_mass_ratio: float = 0.7  # centroid mass vs the reference's (depth-scaled): below = partly hidden
 
 
 @dataclass(frozen=True, eq=False)
 class Reference:
     """The flat frame: per-view node pixels (K, 2), marker radius (px) and templates; the nodes
     in left-camera coordinates (K, 3) mm; the sample frame (rotation (3, 3), origin (3,) mm) and
-    the nodes in it (K, 3); per-node residual (K,) px; image size (w, h)."""
+    the nodes in it (K, 3); per-node residual (K,) px; image size (w, h); per view, each marker's
+    centroid mass (2, K) and depth from that camera (2, K) mm."""
 
     left_px: F64
     right_px: F64
@@ -63,6 +66,8 @@ class Reference:
     image_size: tuple[int, int]
     grid_scale: float
     px_per_mm: float
+    mass: F64 = field(default_factory=lambda: np.zeros((2, 0)))
+    depth_mm: F64 = field(default_factory=lambda: np.zeros((2, 0)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,7 +100,7 @@ def make_reference(
     prm = params or MeasureParams()
     grays = _check_images(left, right, cal)
     k = sample.n_nodes
-    px, radii, templates = [], [], []
+    px, radii, templates, masses = [], [], [], []
     for view, gray in zip(VIEWS, grays, strict=True):
         blobs = find_blobs(gray, k, view)
         pts = np.array([b.xy for b in blobs])
@@ -104,6 +109,7 @@ def make_reference(
         r = float(np.median([b.radius_px for b in blobs]))
         px.append(pts)
         radii.append(r)
+        masses.append(np.array([blobs[i].mass for i in idx]))
         templates.append(tuple(cut_template(gray, (float(x), float(y)), r) for x, y in pts))
     xyz, res = triangulate(cal, px[0], px[1])
     worst = float(np.median(res))
@@ -112,7 +118,7 @@ def make_reference(
             f"reference: median triangulation residual {worst:.2f} px exceeds {prm.max_residual_px} px; "
             "swapped cameras or wrong calibration?"
         )
-    rot, origin, scale, q = fit_sample_frame(sample.node_xy_mm, xyz)
+    rot, origin, scale, q = fit_sample_frame(sample.node_xy_mm, xyz, cal.camera_centres_mm().mean(axis=0))
     if abs(scale - 1.0) > prm.max_grid_scale_error:
         raise MetatwinError(
             f"reference: the triangulated node grid is {scale:.3f}x the size of sample {sample.name}'s; "
@@ -126,14 +132,17 @@ def make_reference(
     flatness = float(np.max(np.abs(q[:, 2])))
     if flatness > 0.25 * min(sample.pitch_x_mm, sample.pitch_y_mm):
         raise MetatwinError(f"reference: nodes are {flatness:.2f} mm off their plane; is the reference flat?")
-    pitch_px = float(np.median(np.linalg.norm(np.diff(px[0].reshape(sample.n_rows, sample.n_cols, 2), axis=1), axis=2))) \
-        if sample.n_cols > 1 else float(np.median(np.linalg.norm(np.diff(px[0], axis=0), axis=1)))
+    if sample.n_cols > 1:
+        steps = np.diff(px[0].reshape(sample.n_rows, sample.n_cols, 2), axis=1)
+    else:
+        steps = np.diff(px[0], axis=0)
+    pitch_px = float(np.median(np.linalg.norm(steps, axis=-1)))
     pitch_mm = sample.pitch_x_mm if sample.n_cols > 1 else sample.pitch_y_mm
     return Reference(
         left_px=px[0], right_px=px[1], radius_px=(radii[0], radii[1]),
         templates=(templates[0], templates[1]), xyz_cam_mm=xyz, frame_rot=rot, frame_origin_mm=origin,
         xyz_mm=q, residual_px=res, image_size=cal.image_size, grid_scale=scale,
-        px_per_mm=pitch_px / pitch_mm,
+        px_per_mm=pitch_px / pitch_mm, mass=np.array(masses), depth_mm=camera_depths(cal, xyz),
     )
 
 
@@ -176,6 +185,7 @@ def measure(
     xyz = np.full((k, 3), np.nan)
     residual = np.full(k, np.nan)
     score = np.zeros(k)
+    mass = np.full((2, k), np.nan)
     if pairs:
         lp = np.array([cands[0][i][a].xy for i, a, _ in pairs])
         rp = np.array([cands[1][i][b].xy for i, _, b in pairs])
@@ -196,12 +206,15 @@ def measure(
             xyz[i], residual[i] = q[pick], err[pick]
             _, a, b = pairs[pick]
             score[i] = min(cands[0][i][a].score, cands[1][i][b].score)
+            mass[:, i] = cands[0][i][a].mass, cands[1][i][b].mass
             if ok_rows.size > 1 and np.ptp(q[ok_rows, 2]) > 0.25 * pitch:
                 reasons[i] = f"marker found twice (consistent matches {np.ptp(q[ok_rows, 2]):.2f} mm apart in dz)"
             elif not ok_rows.size and shift[pick] > prm.max_inplane_frac * pitch:
-                reasons[i] = f"moved {shift[pick]:.2f} mm in plane (limit {prm.max_inplane_frac * pitch:.2f} mm): wrong match?"
+                reasons[i] = (f"moved {shift[pick]:.2f} mm in plane (limit {prm.max_inplane_frac * pitch:.2f} mm): "
+                              "wrong match?")
             elif not ok_rows.size:
                 reasons[i] = f"inconsistent between views (residual {err[pick]:.2f} px > {prm.max_residual_px})"
+    reasons = _occlusions(cal, ref, prm, sample, xyz, found, mass, reasons)
     ok = np.isfinite(residual)
     frame_error = ""
     if ok.any() and float(np.nanmedian(residual)) > prm.max_residual_px:
@@ -219,6 +232,47 @@ def measure(
         dz_mm=dz, xyz_mm=xyz, valid=valid, residual_px=residual, left_px=found[0], right_px=found[1],
         reasons=tuple(reasons), frame_error=frame_error, score=score,
     )
+
+
+def camera_depths(cal: StereoCalibration, xyz_cam_mm: F64) -> F64:
+    """(2, K) depth (mm, along each camera's optical axis) of (K, 3) left-camera points."""
+    pts = np.asarray(xyz_cam_mm, float)
+    right = pts @ cal.R.T + cal.T.reshape(1, 3)
+    return np.vstack([pts[:, 2], right[:, 2]])
+
+
+def _occlusions(
+    cal: StereoCalibration, ref: Reference, prm: MeasureParams, sample: Sample, xyz: F64, found: F64,
+    mass: F64, reasons: list[str],
+) -> list[str]:
+    """Flag nodes whose disc is (partly) hidden in a view: behind the dark pad of a node nearer to
+    that camera (predicted from the triangulated positions and the marker geometry), or dimmer
+    than the reference marker scaled to its depth (an unknown occluder). ``xyz`` (K, 3) sample
+    frame mm, ``found`` (2, K, 2) px, ``mass`` (2, K); returns the updated reasons."""
+    out = list(reasons)
+    ok = np.isfinite(xyz[:, 0])
+    if not ok.any():
+        return out
+    cam = np.where(ok[:, None], xyz, ref.xyz_mm) @ ref.frame_rot.T + ref.frame_origin_mm
+    depth = camera_depths(cal, cam)
+    for v in range(2):
+        r = ref.radius_px[v] * ref.depth_mm[v] / depth[v]  # (K,) disc radius at each node's depth
+        gap = np.abs(found[v][:, None, :] - found[v][None, :, :])  # (i, j, 2) px
+        reach = prm.pad_over_disc * r[None, :] + 1.2 * r[:, None] + 1.0  # pad of j meets disc of i
+        hit = (ok[:, None] & ok[None, :] & (depth[v][None, :] < depth[v][:, None])
+               & np.all(gap < reach[..., None], axis=2))
+        np.fill_diagonal(hit, False)
+        ratio = mass[v] / (ref.mass[v] * (ref.depth_mm[v] / depth[v]) ** 2)
+        for i in np.flatnonzero(ok):
+            if out[i]:
+                continue
+            if hit[i].any():
+                j = int(np.flatnonzero(hit[i])[np.argmin(np.hypot(*gap[i, hit[i]].T))])
+                out[i] = f"hidden behind {sample.node_names[j]} in the {VIEWS[v]} view"
+            elif ratio[i] < prm.min_mass_ratio:
+                out[i] = (f"partly hidden in the {VIEWS[v]} view (marker {ratio[i]:.0%} as bright as in "
+                          "the reference)")
+    return out
 
 
 def _drop_claimed(
