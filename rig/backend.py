@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from control.backend import Frame, Limits
 from control.errors import ConfigError
-from rig.cameras import CameraSpec, FolderReplay, StereoSource, open_stereo
+from rig.cameras import CameraSpec, StereoSource, open_stereo, parse_sources
 from rig.client import ClientOptions, RigClient
 from rig.protocol import parse_host_port
 
@@ -92,16 +92,45 @@ class RigBackend:
         self.close()
 
 
-def open_cameras(cameras: StereoSource | tuple[CameraSpec, CameraSpec] | str) -> StereoSource:
-    """A stereo source from a source object, a (left, right) pair of :class:`CameraSpec`, or a
-    replay folder path."""
+def open_cameras(cameras: StereoSource | tuple[CameraSpec, CameraSpec] | str, **camera: Any) -> StereoSource:
+    """A stereo source from a source object, a (left, right) pair of :class:`CameraSpec`, or text
+    for :func:`rig.cameras.parse_sources` (a replay folder, or ``LEFT,RIGHT``: device indices,
+    video files, URLs); ``camera``: width, height, fps, exposure for text sources."""
     if isinstance(cameras, str):
-        return FolderReplay(cameras)
+        return parse_sources(cameras, **camera)
     if isinstance(cameras, tuple):
         if len(cameras) != 2 or not all(isinstance(c, CameraSpec) for c in cameras):
             raise ConfigError("rig cameras: expected a (left, right) pair of CameraSpec")
         return open_stereo(cameras[0], cameras[1])
     return cameras
+
+
+def client_options(timeout_s: float | None = None, connect_timeout_s: float | None = None,
+                   retries: int | None = None, backoff_s: float | None = None,
+                   backoff_max_s: float | None = None) -> ClientOptions:
+    """:class:`ClientOptions` from scenario keys (``None``: the default), checked."""
+    given = {"timeout_s": timeout_s, "connect_timeout_s": connect_timeout_s, "backoff_s": backoff_s,
+             "backoff_max_s": backoff_max_s}
+    for key, value in given.items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float) or not value > 0):
+            raise ConfigError(f"hil.{key} = {value!r}; expected a positive number of seconds")
+    if retries is not None and (isinstance(retries, bool) or not isinstance(retries, int) or retries < 0):
+        raise ConfigError(f"hil.retries = {retries!r}; expected an int >= 0")
+    kw: dict[str, Any] = {k: float(v) for k, v in given.items() if v is not None}
+    if retries is not None:
+        kw["retries"] = retries
+    return ClientOptions(**kw)
+
+
+def refuse_unknown(options: dict[str, Any], allowed: tuple[str, ...]) -> None:
+    """ConfigError naming the first unknown scenario option of ``[hil]``."""
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ConfigError(f"hil.{unknown[0]} is not an option; allowed: {', '.join(allowed)}")
+
+
+CAMERA_KEYS = ("camera_width", "camera_height", "camera_fps", "camera_exposure")
+LINK_KEYS = ("timeout_s", "connect_timeout_s", "retries", "backoff_s", "backoff_max_s")
 
 
 def open_rig(
@@ -113,27 +142,35 @@ def open_rig(
     current_matrix_ma_per_v: NDArray[np.float64] | None = None,
     settle_s: float = DEFAULT_SETTLE_S,
     options: ClientOptions | None = None,
-    **client_kwargs: Any,
+    **scenario: Any,
 ) -> RigBackend:
     """Connect to a rig server and return it as a Backend.
 
     ``host_port``: ``"HOST:PORT"`` of ``metatwin rig serve``; ``sample_name``: a preset of
     :func:`twin.samples.get_sample` (its resistor network gives the current matrix unless
     ``current_matrix_ma_per_v`` (B, P) is passed, e.g. for a cut beam); ``cameras``: a stereo
-    source, a ``(left, right)`` pair of :class:`~rig.cameras.CameraSpec`, or a replay folder;
-    ``limits``: default :class:`control.backend.Limits` (0-4 V, 27.5 mA); ``settle_s``: pause after
-    each command (s). The server must drive the same number of ports as the sample has.
+    source, a ``(left, right)`` pair of :class:`~rig.cameras.CameraSpec`, or text (a replay
+    folder, or ``LEFT,RIGHT`` device indices / video files / URLs); ``limits``: default
+    :class:`control.backend.Limits` (0-4 V, 27.5 mA); ``settle_s``: pause after each command (s).
+    ``scenario``: the ``[hil]`` keys of a scenario: ``camera_width``/``camera_height`` (px),
+    ``camera_fps``, ``camera_exposure`` (driver units), ``timeout_s``, ``connect_timeout_s``,
+    ``retries``, ``backoff_s``, ``backoff_max_s`` (the link), and the HIL-only ``watchdog_ms``,
+    ``calibration`` (ignored here: they belong to the server). The server must drive as many
+    ports as the sample has.
     """
+    refuse_unknown(scenario, (*CAMERA_KEYS, *LINK_KEYS, "watchdog_ms", "calibration"))
     host, port = parse_host_port(host_port)
     if current_matrix_ma_per_v is None:
         from twin.actuation.network import build_network
         from twin.samples import get_sample
 
         current_matrix_ma_per_v = build_network(get_sample(sample_name)).current_matrix
-    source = open_cameras(cameras)
+    if options is None:
+        options = client_options(**{k: scenario[k] for k in LINK_KEYS if k in scenario})
+    camera = {k[len("camera_"):]: scenario[k] for k in CAMERA_KEYS if k in scenario}
+    source = open_cameras(cameras, **camera)
     try:
-        client = RigClient(host, port, current_matrix_ma_per_v, limits or Limits(),
-                           options=options or ClientOptions(), **client_kwargs)
+        client = RigClient(host, port, current_matrix_ma_per_v, limits or Limits(), options=options)
     except Exception:
         source.close()
         raise

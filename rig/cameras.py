@@ -2,10 +2,14 @@
 
 :class:`StereoCamera` wraps two OpenCV ``VideoCapture`` objects (device index, file path or URL)
 and captures near-simultaneously: ``grab()`` both (each stamped with ``time.monotonic``), then
-``retrieve()`` both, so the two exposures are as close as the drivers allow. :class:`FolderReplay`
-replays image pairs from a folder: ``left_*.png``/``right_*.png`` pairs (sorted by name) or the
-vision convention ``DIR/left.png`` + ``DIR/right.png``. Every source returns :class:`StereoShot`
-with RGB uint8 images (OpenCV's BGR is converted here, once).
+``retrieve()`` both, so the two exposures are as close as the drivers allow; a camera that
+delivers another size than the one asked for is an error, not a silent rescale. Two replay
+sources stand in for the cameras: :class:`FolderReplay` replays image pairs from a folder
+(``left_*.png``/``right_*.png`` pairs sorted by name, or ``DIR/left.png`` + ``DIR/right.png``),
+and :func:`open_video_replay` two video files through the same ``VideoCapture`` code as the
+cameras (rewinding at the end, or not). Every source returns :class:`StereoShot` with RGB uint8
+images (OpenCV's BGR is converted here, once). :func:`parse_sources` turns the text a user
+writes (``"0,1"``, ``"left.avi,right.avi"``, a folder) into a source.
 """
 
 from __future__ import annotations
@@ -109,29 +113,55 @@ def open_capture(
 
 
 class StereoCamera:
-    """Two captures used as a stereo pair; a context manager that releases both."""
+    """Two captures used as a stereo pair; a context manager that releases both.
+
+    ``sizes``: the (width, height) in px each camera must deliver (``None``: any); ``rewind``:
+    at the end of a recording (a grab fails), seek both to frame 0 once and grab again (replay).
+    """
 
     def __init__(self, left: VideoCaptureLike, right: VideoCaptureLike,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic, *,
+                 sizes: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None),
+                 names: tuple[str, str] = ("left", "right"), rewind: bool = False) -> None:
         self._left, self._right = left, right
         self._clock = clock
+        self._sizes = sizes
+        self._names = names
+        self._rewind = rewind
         self._closed = False
+        self.frames = 0
+
+    def _grab_both(self) -> tuple[bool, bool, float, float]:
+        ok_l = self._left.grab()
+        t_l = self._clock()
+        ok_r = self._right.grab()
+        t_r = self._clock()
+        return ok_l, ok_r, t_l, t_r
 
     def capture(self) -> StereoShot:
         """Grab both, then retrieve both (near-simultaneous exposures)."""
         if self._closed:
             raise DeviceError("stereo camera is closed")
-        ok_l = self._left.grab()
-        t_l = self._clock()
-        ok_r = self._right.grab()
-        t_r = self._clock()
+        ok_l, ok_r, t_l, t_r = self._grab_both()
+        if not (ok_l and ok_r) and self._rewind and self.frames:
+            for cap in (self._left, self._right):
+                cap.set(cv2.CAP_PROP_POS_FRAMES, 0.0)
+            ok_l, ok_r, t_l, t_r = self._grab_both()
         if not (ok_l and ok_r):
-            raise DeviceError(f"camera grab failed ({'left' if not ok_l else 'right'})")
+            which = self._names[0] if not ok_l else self._names[1]
+            end = f" (end of the recording after {self.frames} frames)" if self.frames else ""
+            raise DeviceError(f"camera {which}: grab failed{end}")
         got_l, img_l = self._left.retrieve()
         got_r, img_r = self._right.retrieve()
         if not (got_l and got_r):
-            raise DeviceError(f"camera retrieve failed ({'left' if not got_l else 'right'})")
-        return StereoShot(_to_rgb(img_l, "left"), _to_rgb(img_r, "right"), t_l, t_r)
+            raise DeviceError(f"camera {self._names[0] if not got_l else self._names[1]}: retrieve failed")
+        left, right = _to_rgb(img_l, self._names[0]), _to_rgb(img_r, self._names[1])
+        for img, size, name in ((left, self._sizes[0], self._names[0]), (right, self._sizes[1], self._names[1])):
+            if size is not None and (img.shape[1], img.shape[0]) != size:
+                raise DeviceError(f"camera {name} delivers {img.shape[1]}x{img.shape[0]} px, asked for "
+                                  f"{size[0]}x{size[1]} (width/height)")
+        self.frames += 1
+        return StereoShot(left, right, t_l, t_r)
 
     def close(self) -> None:
         if not self._closed:
@@ -148,17 +178,65 @@ class StereoCamera:
         self.close()
 
 
+def _size(spec: CameraSpec) -> tuple[int, int] | None:
+    if spec.width is None and spec.height is None:
+        return None
+    if spec.width is None or spec.height is None:
+        raise ConfigError(f"camera {spec.source!r}: give both width and height, or neither")
+    return (spec.width, spec.height)
+
+
 def open_stereo(left: CameraSpec, right: CameraSpec,
                 factory: Callable[[Any], VideoCaptureLike] = cv2.VideoCapture,
-                clock: Callable[[], float] = time.monotonic) -> StereoCamera:
+                clock: Callable[[], float] = time.monotonic, *, rewind: bool = False) -> StereoCamera:
     """Open both cameras (a video file path replays a recording through the same code)."""
+    sizes = (_size(left), _size(right))
     cap_l = open_capture(left, factory)
     try:
         cap_r = open_capture(right, factory)
     except Exception:
         cap_l.release()
         raise
-    return StereoCamera(cap_l, cap_r, clock)
+    return StereoCamera(cap_l, cap_r, clock, sizes=sizes, rewind=rewind,
+                        names=(f"left {left.source!r}", f"right {right.source!r}"))
+
+
+def open_video_replay(left: str | Path, right: str | Path, *, loop: bool = False,
+                      clock: Callable[[], float] = time.monotonic) -> StereoCamera:
+    """Replay two recorded videos frame by frame (``loop``: start again at the end, else the end
+    is a :class:`DeviceError`)."""
+    for path in (left, right):
+        if not Path(path).is_file():
+            raise ConfigError(f"{path}: replay video not found")
+    return open_stereo(CameraSpec(str(left)), CameraSpec(str(right)), clock=clock, rewind=loop)
+
+
+def _source(text: str) -> int | str:
+    text = text.strip()
+    return int(text) if text.isdigit() else text
+
+
+def parse_sources(text: str, *, width: int | None = None, height: int | None = None, fps: float | None = None,
+                  exposure: float | None = None) -> StereoSource:
+    """A stereo source from text: a replay folder, or ``LEFT,RIGHT`` where each is a device index,
+    a video file or a URL (files replay through VideoCapture, looping). ``width``/``height`` (px),
+    ``fps`` and ``exposure`` are requested from both live cameras."""
+    if not text.strip():
+        raise ConfigError("cameras: expected a replay folder or LEFT,RIGHT (device index, video file or URL)")
+    if "," not in text:
+        if Path(text).is_dir():
+            return FolderReplay(text)
+        raise ConfigError(f"cameras '{text}': not a folder; expected a replay folder or LEFT,RIGHT "
+                          "(device index, video file or URL each)")
+    parts = text.split(",")
+    if len(parts) != 2 or not all(p.strip() for p in parts):
+        raise ConfigError(f"cameras '{text}': expected exactly two sources, LEFT,RIGHT")
+    left, right = (_source(p) for p in parts)
+    files = [isinstance(x, str) and Path(x).is_file() for x in (left, right)]
+    if all(files):
+        return open_video_replay(str(left), str(right), loop=True)
+    specs = [CameraSpec(x, width, height, fps, exposure) for x in (left, right)]
+    return open_stereo(specs[0], specs[1])
 
 
 def _read_rgb(path: Path) -> NDArray[np.uint8]:

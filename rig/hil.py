@@ -12,6 +12,7 @@ quantisation, framing and register write is the rig's.
 from __future__ import annotations
 
 from types import TracebackType
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -19,6 +20,7 @@ from numpy.typing import NDArray
 from control.backend import Backend, Frame, Limits
 from control.errors import ConfigError, DeviceError
 from rig.amplifier import Amplifier, load_config
+from rig.backend import CAMERA_KEYS, LINK_KEYS, client_options, refuse_unknown
 from rig.client import Ack, ClientOptions, RigClient
 from rig.spawn import ServerProcess, start_server
 
@@ -121,6 +123,7 @@ def open_hil(
     options: ClientOptions | None = None,
     close_plant: bool = True,
     ready_timeout_s: float = 30.0,
+    **scenario: Any,
 ) -> HilBackend:
     """Start an emulating rig server on 127.0.0.1 (ephemeral port, separate process) and return a
     Backend that drives ``plant`` through it.
@@ -129,10 +132,20 @@ def open_hil(
     ``current_matrix_ma_per_v`` (B, P) is given, the client too); ``limits``: default
     ``plant.limits``; ``calibration``: the rig calibration TOML (default shipped file) used by both
     the server and the output->volts mapping; ``watchdog_ms``: the server's watchdog (default
-    10 s: the twin is slow); ``close_plant``: :meth:`HilBackend.close` also closes ``plant``.
+    10 s: the twin is slow); ``close_plant``: :meth:`HilBackend.close` also closes ``plant``;
+    ``scenario``: the other ``[hil]`` keys of a scenario: the link's ``timeout_s``,
+    ``connect_timeout_s``, ``retries``, ``backoff_s``, ``backoff_max_s``, and the rig-only
+    ``cameras``, ``settle_s`` and ``camera_*`` keys (ignored: in HIL the twin renders the frames
+    and settles itself), so that one scenario file serves ``--backend hil`` and ``--backend rig``.
     """
     from twin.actuation.network import build_network
     from twin.samples import get_sample
+
+    refuse_unknown(scenario, (*LINK_KEYS, *CAMERA_KEYS, "cameras", "settle_s"))
+    if not (isinstance(watchdog_ms, int | float) and not isinstance(watchdog_ms, bool) and watchdog_ms > 0):
+        raise ConfigError(f"hil.watchdog_ms = {watchdog_ms!r}; expected a positive number of ms")
+    if options is None:
+        options = client_options(**{k: scenario[k] for k in LINK_KEYS if k in scenario})
 
     sample = get_sample(sample_name)
     if plant.n_ports != sample.n_ports:
@@ -145,7 +158,7 @@ def open_hil(
     server = start_server(sample_name, watchdog_ms=watchdog_ms, calibration=calibration, limits=lim,
                           ready_timeout_s=ready_timeout_s)
     try:
-        client = RigClient(server.host, server.port, matrix, lim, options=options or ClientOptions())
+        client = RigClient(server.host, server.port, matrix, lim, options=options)
     except Exception:
         server.stop()
         raise
