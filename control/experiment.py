@@ -35,6 +35,7 @@ class ExperimentConfig:
     max_iterations: int = 15
     stop_fraction: float = 0.005
     fd_step_v: float = 0.05
+    loss_scale: float = 0.0
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
@@ -81,6 +82,15 @@ def central_pair(x: NDArray[np.float64], j: int, h: float, lo: float, hi: float
     return a, b
 
 
+def loss_scale_from(loss: float, grad: NDArray[np.float64]) -> float:
+    """``2 f / |g|^2`` (V^2): the inverse curvature along the gradient of a quadratic loss whose
+    minimum is 0. SLSQP minimising ``f`` times this starts with a Hessian of the right size."""
+    g2 = float(grad @ grad)
+    if not (loss > 0 and g2 > 0 and np.isfinite(g2)):
+        return 1.0
+    return 2.0 * loss / g2
+
+
 def run_experiment(plant: MeasuredPlant, x0: NDArray[np.float64], config: ExperimentConfig,
                    *, controller: str = "experiment") -> LoopResult:
     """SLSQP on measured losses from ``x0`` (P,) (V) until the stopping rule; see module doc."""
@@ -89,6 +99,7 @@ def run_experiment(plant: MeasuredPlant, x0: NDArray[np.float64], config: Experi
     f_stop = config.stop_fraction * flat_loss(plant.target_mm, plant.length_mm)
     n_jac = 0
     cache: dict[bytes, Evaluation] = {}
+    grads: dict[bytes, NDArray[np.float64]] = {}
 
     def at(x: NDArray[np.float64]) -> Evaluation:
         key = np.asarray(x, dtype=float).tobytes()
@@ -99,11 +110,12 @@ def run_experiment(plant: MeasuredPlant, x0: NDArray[np.float64], config: Experi
                 raise _Stop(f"f = {ev.loss:.3g} <= {config.stop_fraction} f(0)")
         return cache[key]
 
-    def fun(x: NDArray[np.float64]) -> float:
-        return at(x).loss
-
-    def jac(x: NDArray[np.float64]) -> NDArray[np.float64]:
+    def measured_grad(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Unscaled 3-point finite-difference gradient (1 / V), 2P measured probes, one iteration."""
         nonlocal n_jac
+        key = np.asarray(x, dtype=float).tobytes()
+        if key in grads:
+            return grads[key]
         if n_jac >= config.max_iterations:
             raise _Stop(f"{config.max_iterations} iterations")
         n_jac += 1
@@ -114,14 +126,19 @@ def run_experiment(plant: MeasuredPlant, x0: NDArray[np.float64], config: Experi
             eb = plant.evaluate(b, kind="probe")
             dv = eb.applied_v[j] - ea.applied_v[j]
             grad[j] = (eb.loss - ea.loss) / dv if abs(dv) > 1e-9 else 0.0
+        grads[key] = grad
         return grad
 
     reason = ""
+    scale = config.loss_scale or 1.0
     try:
-        at(fs.project(np.asarray(x0, dtype=float)))
-        res = so.minimize(fun, fs.project(np.asarray(x0, dtype=float)), jac=jac, method="SLSQP",
-                          bounds=fs.bounds(), constraints=fs.slsqp_constraints(),
-                          options={"maxiter": config.max_iterations + 1, "ftol": 1e-12 * max(f_stop, 1e-12)})
+        start = fs.project(np.asarray(x0, dtype=float))
+        first = at(start)
+        if not config.loss_scale:
+            scale = loss_scale_from(first.loss, measured_grad(start))
+        res = so.minimize(lambda x: scale * at(x).loss, start, jac=lambda x: scale * measured_grad(x),
+                          method="SLSQP", bounds=fs.bounds(), constraints=fs.slsqp_constraints(),
+                          options={"maxiter": config.max_iterations + 1, "ftol": 1e-12 * scale * max(f_stop, 1e-12)})
         reason = f"SLSQP: {res.message}"
     except _Stop as stop:
         reason = stop.reason

@@ -93,7 +93,9 @@ class RunLog:
     """The recording of one run; use as the evaluation sink (``log(controller, evaluation, frame)``).
 
     ``current_matrix_ma_per_v`` (B, P) gives the beam currents shown for the applied volts.
-    ``images_every`` logs the camera images of every n-th evaluation (1: all; probes included).
+    Camera images are logged for the points a controller chose (``kind == "iterate"``), every
+    ``images_every``-th of them, never for finite-difference or identification probes (a 4x4
+    experiment-driven run measures ~500 probes: their images would make the file ~0.3 GB).
     """
 
     def __init__(self, path: str | Path, sample: Sample, controllers: Sequence[str],
@@ -106,6 +108,7 @@ class RunLog:
         self.images_every = max(1, int(images_every))
         self.surface = surface and surface_available()
         self.targets: dict[str, NDArray[np.float64]] = {}
+        self._iterates: dict[str, int] = {}
         self.rec = rr.RecordingStream("metatwin", recording_id=None)
         self.rec.save(self.path, default_blueprint=blueprint(controllers))
         self.rec.send_recording_name(recording_name)
@@ -131,7 +134,10 @@ class RunLog:
     def __call__(self, controller: str, ev: Evaluation, frame: Frame) -> None:
         rec = self.rec
         rec.set_time("evaluation", sequence=ev.index)
-        if ev.index % self.images_every == 0:
+        n_iter = self._iterates.get(controller, 0)
+        if ev.kind == "iterate":
+            self._iterates[controller] = n_iter + 1
+        if ev.kind == "iterate" and n_iter % self.images_every == 0:
             for side, img in (("left", frame.left), ("right", frame.right)):
                 data = self._jpeg(img)
                 if data:

@@ -10,6 +10,7 @@ there), and listed in ``invalid``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,9 @@ from control.errors import ConfigError
 from twin.samples import Sample
 
 HIST_EDGES = np.linspace(-0.10, 0.10, 41)  # fractions of L, 0.5% bins; the ends collect the tails
+
+Grid = tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+Interpolator = Callable[[Sample, NDArray[np.float64], int], Grid]
 
 
 @dataclass(frozen=True)
@@ -62,8 +66,12 @@ def interpolate(sample: Sample, dz_mm: NDArray[np.float64], n: int = 21
 
 
 def shape_error(sample: Sample, dz_mm: NDArray[np.float64], valid: NDArray[np.bool_],
-                target_mm: NDArray[np.float64], n: int = 21) -> ShapeError:
-    """The report of shape ``dz_mm`` (K,) (valid mask (K,)) against ``target_mm`` (K,), in mm."""
+                target_mm: NDArray[np.float64], n: int = 21, *,
+                interp: Interpolator | None = None) -> ShapeError:
+    """The report of shape ``dz_mm`` (K,) (valid mask (K,)) against ``target_mm`` (K,), in mm.
+
+    ``interp(sample, dz_mm, n) -> (X, Y, Z)`` makes the surfaces (default :func:`interpolate`)."""
+    surf = interpolate if interp is None else interp
     dz = np.asarray(dz_mm, dtype=float)
     tgt = np.asarray(target_mm, dtype=float)
     ok = np.asarray(valid, dtype=bool) & np.isfinite(dz)
@@ -74,8 +82,10 @@ def shape_error(sample: Sample, dz_mm: NDArray[np.float64], valid: NDArray[np.bo
     e = np.where(ok, (dz - tgt) / length, np.nan)
     ev = e[ok]
     filled = np.where(ok, dz, tgt)
-    x, y, z = interpolate(sample, filled, n)
-    _, _, zt = interpolate(sample, tgt, n)
+    x, y, z = surf(sample, filled, n)
+    _, _, zt = surf(sample, tgt, n)
+    if z.shape != (n, n) or zt.shape != (n, n):
+        raise ConfigError(f"error report: the interpolated surface must be {n}x{n}, got {z.shape}")
     se = (z - zt) / length
     counts, edges = np.histogram(np.clip(se.ravel(), HIST_EDGES[0], HIST_EDGES[-1]), bins=HIST_EDGES)
     return ShapeError(

@@ -5,7 +5,8 @@ Order of a run: open the plant and (twin, HIL) the unperturbed reference twin; o
 the model-driven inverse once; then, each after a reset of the plant, run the controllers:
 
 - ``model``: apply the model-driven voltages, measure once (1 evaluation);
-- ``experiment``: the paper's measured SLSQP from 0 V (the flat surface);
+- ``experiment``: the paper's measured SLSQP from the flat surface (every port at mid-range, so no
+  current flows: the same shape as 0 V, but away from the bounds that a 0 V start sits on);
 - ``hybrid``: the same loop from the model-driven voltages;
 - ``broyden``: the model-seeded, Broyden-corrected loop from the model-driven voltages.
 
@@ -90,7 +91,7 @@ def run_controller(name: str, plant: MeasuredPlant, scn: Scenario, model: Linear
         return LoopResult("model", ev, inverse.iterations, 1, inverse.wall_s + time.perf_counter() - t0,
                           inverse.message)
     if name == "experiment":
-        return run_experiment(plant, np.zeros(model.n_ports), scn.experiment)
+        return run_experiment(plant, plant.feasible.centre_v, scn.experiment)
     if name == "hybrid":
         return run_experiment(plant, inverse.volts, scn.experiment, controller="hybrid")
     return run_broyden(plant, model, inverse.volts, scn.broyden)

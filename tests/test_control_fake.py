@@ -18,15 +18,17 @@ from twin.actuation.network import build_network
 from twin.samples import Sample, get_sample
 
 
-def true_coupling(sample: Sample, gain_mm_per_ma: float = 0.12) -> np.ndarray:
-    """(K, P) linear coupling of the fake physics (mm per V)."""
+def true_coupling(sample: Sample, gain_mm_per_ma: float = 0.12, row_gain: float = 1.0,
+                  col_gain: float = 1.0) -> np.ndarray:
+    """(K, P) linear coupling of the fake physics (mm per V); ``row_gain``/``col_gain`` scale the
+    force on row/column beams (a turned field: stronger on one axis, weaker on the other)."""
     net = build_network(sample)
     k = sample.n_nodes
     idx = {n: i for i, n in enumerate(sample.node_names)}
     share = np.zeros((k, len(sample.beams)))
     stiff = np.eye(k) * 1.0
     for b, beam in enumerate(sample.beams):
-        sign = 1.0 if beam.axis == "row" else -1.0
+        sign = row_gain if beam.axis == "row" else -col_gain
         ends = [idx[n] for n in (beam.start, beam.end) if n in idx]
         for i in ends:
             share[i, b] += 0.5 * sign
