@@ -58,15 +58,27 @@ class StereoRenderer:
             raise DeviceError(f"render: cannot create an offscreen GL context ({exc}); set MUJOCO_GL=egl") from exc
         self._distortion_map = distortion_map(camera)
 
-    def render_view(self, data: mujoco.MjData, name: str) -> Image:
-        """One camera's (H, W, 3) RGB uint8 frame, sensor model applied."""
+    def render_ideal(self, data: mujoco.MjData, name: str) -> Image:
+        """One camera's ideal (H, W, 3) RGB uint8 render (pinhole, no sensor model)."""
         self._renderer.update_scene(data, camera=self._ids[CAMERA_NAMES.index(name)], scene_option=self._option)
-        ideal = self._renderer.render()
-        return apply_sensor(ideal, self.camera, self.rng, self._distortion_map)
+        return np.asarray(self._renderer.render(), dtype=np.uint8)
 
-    def render(self, data: mujoco.MjData) -> tuple[Image, Image]:
-        """(left, right) RGB uint8 frames of the current state (call ``mj_forward`` first)."""
-        return self.render_view(data, "left"), self.render_view(data, "right")
+    def render_view(self, data: mujoco.MjData, name: str, frames: int = 1) -> Image:
+        """One camera's (H, W, 3) RGB uint8 frame, sensor model applied; ``frames`` > 1 averages
+        that many exposures of the (still) scene, each with its own noise, as a calibration of a
+        board held still does."""
+        ideal = self.render_ideal(data, name)
+        if frames <= 1:
+            return apply_sensor(ideal, self.camera, self.rng, self._distortion_map)
+        acc = np.zeros(ideal.shape, np.float32)
+        for _ in range(frames):
+            acc += apply_sensor(ideal, self.camera, self.rng, self._distortion_map)
+        return np.asarray(np.rint(acc / np.float32(frames)), dtype=np.uint8)
+
+    def render(self, data: mujoco.MjData, frames: int = 1) -> tuple[Image, Image]:
+        """(left, right) RGB uint8 frames of the current state (call ``mj_forward`` first);
+        ``frames``: exposures averaged per view (see :meth:`render_view`)."""
+        return self.render_view(data, "left", frames), self.render_view(data, "right", frames)
 
     def close(self) -> None:
         self._renderer.close()

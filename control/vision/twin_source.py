@@ -22,7 +22,8 @@ _HIDDEN_Z_MM = -14.0  # node markers parked just above the backdrop while the bo
 
 
 def board_poses(
-    sample: Sample, camera: CameraSpec, n: int, rng: np.random.Generator, board: BoardSpec | None = None
+    sample: Sample, camera: CameraSpec, n: int, rng: np.random.Generator, board: BoardSpec | None = None,
+    tilt_deg: tuple[float, float] = (15.0, 40.0), height_mm: tuple[float, float] = (3.0, 20.0),
 ) -> list[tuple[NDArray[np.float64], NDArray[np.float64]]]:
     """``n`` board poses (pos (3,) mm, quat (4,) w-x-y-z) fully inside both views.
 
@@ -34,13 +35,14 @@ def board_poses(
     k = _ideal_k(camera)
     extr = [_world_to_cam(camera, name) for name in CAMERA_NAMES]
     w, h = camera.image_size
-    span = 0.5 * max(sample.sample.length_mm, sample.sample.width_mm)
+    half_h = camera.distance_mm * math.tan(math.radians(camera.fovy_deg) / 2.0)  # view at the sample
+    half_w = half_h * w / h
     out: list[tuple[NDArray[np.float64], NDArray[np.float64]]] = []
-    for _ in range(200 * n):
+    for _ in range(500 * n):
         if len(out) == n:
             break
-        pos = np.array([rng.uniform(-span, span), rng.uniform(-0.6 * span, 0.6 * span), rng.uniform(3.0, 20.0)])
-        tilt = math.radians(rng.uniform(15.0, 40.0))
+        pos = np.array([rng.uniform(-half_w, half_w), rng.uniform(-half_h, half_h), rng.uniform(*height_mm)])
+        tilt = math.radians(rng.uniform(*tilt_deg))
         axis_az = rng.uniform(0.0, 2 * math.pi)
         spin = rng.uniform(-math.pi, math.pi)
         rot = _axis_angle(np.array([math.cos(axis_az), math.sin(axis_az), 0.0]), tilt) @ _axis_angle(
@@ -62,9 +64,10 @@ def board_poses(
 
 
 def render_board_pairs(
-    sample: Sample, camera: CameraSpec, n_poses: int, seed: int = 0
+    sample: Sample, camera: CameraSpec, n_poses: int, seed: int = 0, frames_per_pose: int = 1
 ) -> list[tuple[Image, Image]]:
-    """Render ``n_poses`` (left, right) RGB pairs of the posed board over a marker rig."""
+    """Render ``n_poses`` (left, right) RGB pairs of the posed board over a marker rig, each view
+    the average of ``frames_per_pose`` noisy exposures (the board is still)."""
     import mujoco
 
     from twin.models.scene import marker_rig_spec, set_board_pose, set_node_positions
@@ -81,7 +84,7 @@ def render_board_pairs(
     with StereoRenderer(model, camera, rng=np.random.default_rng(camera.seed + 1000 * seed)) as renderer:
         for pos, quat in board_poses(sample, camera, n_poses, rng):
             set_board_pose(model, data, pos, quat)
-            pairs.append(renderer.render(data))
+            pairs.append(renderer.render(data, frames=frames_per_pose))
     return pairs
 
 
