@@ -46,7 +46,7 @@ def network_model(sample: Sample, gain_mm_per_ma: float = 0.1) -> LinearModel:
         if len(ends) == 2:
             stiff[ends[0], ends[1]] -= 1.0
             stiff[ends[1], ends[0]] -= 1.0
-    c = gain_mm_per_ma * np.linalg.solve(stiff, share @ net.current_matrix)
+    c = np.asarray(gain_mm_per_ma * np.linalg.solve(stiff, share @ net.current_matrix), dtype=float)
     return LinearModel(sample.name, c, np.zeros(sample.n_ports), np.zeros(k), "network")
 
 

@@ -11,7 +11,7 @@ from collections.abc import Callable, Sequence
 
 from control.errors import MetatwinError
 
-Register = Callable[[argparse._SubParsersAction], None]  # type: ignore[type-arg]
+Register = Callable[[argparse._SubParsersAction], None]
 
 
 def _registrars() -> list[Register]:

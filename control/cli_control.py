@@ -17,7 +17,7 @@ import sys
 from control.errors import ConfigError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     """Add this package's subcommands to the ``metatwin`` parser."""
     run = sub.add_parser("run", help="run a scenario: model, experiment, hybrid and broyden loops")
     run.add_argument("scenario", help="scenario TOML file (see scenarios/)")

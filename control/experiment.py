@@ -8,6 +8,13 @@ the change in shape to stand out of the measurement noise. At a bound the pair i
 (``[hi - 2h, hi]``), so the count stays 2P. With the line-search point, one iteration costs
 2P + 1 evaluations (33 for a 4x4), as in the paper's supplementary note.
 
+Scaling: SLSQP's quasi-Newton Hessian starts as the identity, while this loss (fractions of L,
+squared) curves by only ~1e-3 per V^2, so unscaled SLSQP's first steps are ~1e-4 V and it creeps
+(on the twin's 4x4 it had not converged after 15 iterations). The loop therefore minimises
+``s f`` with ``s = 2 f(x0) / |grad f(x0)|^2`` measured at the start (the inverse curvature along
+the gradient of a quadratic whose minimum is 0), which costs no extra evaluation: the start's
+Jacobian is SLSQP's first. ``loss_scale`` fixes ``s`` instead. The stopping rule uses ``f``.
+
 Stopping rule (paper, Methods): ``f <= stop_fraction * f(0)`` at a point SLSQP chose, with
 ``f(0) = sum (u*/L)^2`` the loss of the flat, unactuated surface, or ``max_iterations`` Jacobians.
 The answer is the best measured iterate. The hybrid is the same loop started from the
@@ -30,7 +37,8 @@ from control.evaluate import Evaluation, MeasuredPlant
 @dataclass(frozen=True)
 class ExperimentConfig:
     """``max_iterations`` SLSQP iterations (Jacobians); stop at ``stop_fraction * f(0)``;
-    finite-difference step ``fd_step_v`` (V)."""
+    finite-difference step ``fd_step_v`` (V); SLSQP minimises ``loss_scale * f`` (V^2; 0: the
+    measured ``2 f / |grad f|^2`` at the start, see :func:`loss_scale_from`)."""
 
     max_iterations: int = 15
     stop_fraction: float = 0.005
@@ -44,6 +52,8 @@ class ExperimentConfig:
             raise ConfigError(f"experiment.stop_fraction must be in (0, 1), got {self.stop_fraction}")
         if not 0.0 < self.fd_step_v <= 0.5:
             raise ConfigError(f"experiment.fd_step_v must be in (0, 0.5] V, got {self.fd_step_v}")
+        if not (self.loss_scale >= 0.0 and np.isfinite(self.loss_scale)):
+            raise ConfigError(f"experiment.loss_scale must be >= 0 (0: measured at the start), got {self.loss_scale}")
 
 
 @dataclass(frozen=True)

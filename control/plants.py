@@ -64,6 +64,22 @@ def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
     return open_twin(sample, field=field, perturbation=pert, camera=_camera(scn, sample), seed=scn.seed)
 
 
+def check_backend(scn: Scenario, backend: str, rig_address: str = "") -> None:
+    """Refuse an unknown backend or a rig run without an address or camera source, before anything
+    is opened or written."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"--backend: unknown '{backend}'; choose one of: {', '.join(BACKENDS)}")
+    if backend == "rig":
+        if not rig_address:
+            raise ConfigError("--backend rig needs --rig HOST:PORT")
+        if not dict(scn.hil).get("cameras"):
+            raise ConfigError(f"{scn.path}: key 'hil.cameras' is empty; allowed: a camera replay folder "
+                              "for --backend rig")
+        if scn.measurement.source == "truth":
+            raise ConfigError(f"{scn.path}: key 'measurement.source' got 'truth'; allowed: 'vision' "
+                              "for --backend rig (a rig frame has no ground truth)")
+
+
 def open_plant(scn: Scenario, backend: str, rig_address: str = "") -> Backend:
     """The plant the loops drive: ``twin``, ``hil`` (the twin behind the emulated rig) or ``rig``."""
     if backend == "twin":

@@ -126,8 +126,17 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
     ``plant``/``reference`` inject ready backends (tests, notebooks) instead of opening ``backend``;
     the caller then owns them (the run closes neither).
     """
-    from control.plants import calibration_for, make_measure, open_plant, open_twin_for, scenario_feasible_set
+    from control.plants import (
+        calibration_for,
+        check_backend,
+        make_measure,
+        open_plant,
+        open_twin_for,
+        scenario_feasible_set,
+    )
 
+    if plant is None:
+        check_backend(scn, backend, rig_address)
     sample = get_sample(scn.sample)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
     folder = Path(out_dir) if out_dir is not None else Path("runs") / f"{scn.name}-{stamp}"

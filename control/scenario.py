@@ -176,7 +176,7 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     for c in top.controllers:
         if c not in CONTROLLERS:
             raise ConfigError(f"{source}: key 'controllers' got '{c}'; allowed: {', '.join(CONTROLLERS)}")
-    sec = {name: parse_section(cls, raw.get(name, {}), source, name) for name, cls in SECTIONS.items()}
+    sec: dict[str, Any] = {name: parse_section(cls, raw.get(name, {}), source, name) for name, cls in SECTIONS.items()}
     passthrough = {}
     for name in PASS_THROUGH:
         table = raw.get(name, {})
