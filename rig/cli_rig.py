@@ -3,14 +3,14 @@
 - ``metatwin rig serve --bind HOST:PORT [--watchdog-ms N] [--emulate] [--sample S]``
 - ``metatwin rig status --rig HOST:PORT [--sample S] [--json]``: a monitor's read-back
 - ``metatwin rig calibration [FILE] [--sample S] [--json]``: check a calibration file
-- ``metatwin rig bench [--json] [--n N]``: loopback round trip and HIL overhead
+- ``metatwin rig bench [--json] [--n N] [--twin-n N]``: loopback round trip and HIL overhead
+  (``metatwin bench rig [--json]`` runs the same with the defaults)
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
@@ -39,6 +39,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     bench = rsub.add_parser("bench", help="loopback round-trip time and HIL overhead")
     bench.add_argument("--json", action="store_true", help="print the result as JSON")
     bench.add_argument("--n", type=int, default=500, help="commands per measurement (default 500)")
+    bench.add_argument("--twin-n", type=int, default=30, metavar="N",
+                       help="twin evaluations each way for the HIL-over-twin cost (0: skip the twin; default 30)")
     bench.add_argument("--sample", default="4x4", help="sample preset (default 4x4)")
     bench.set_defaults(func=_bench)
 
@@ -101,11 +103,10 @@ def _calibration(args: argparse.Namespace) -> int:
 
 def _bench(args: argparse.Namespace) -> int:
     from control.errors import ConfigError
-    from rig.bench import format_report, run_bench
+    from rig.bench import main
 
     if args.n < 20:
         raise ConfigError(f"--n must be at least 20, got {args.n}")
-    result = run_bench(args.sample, n=args.n)
-    print(json.dumps(result) if args.json else format_report(result))
-    sys.stdout.flush()
-    return 0
+    if args.twin_n < 0:
+        raise ConfigError(f"--twin-n must be >= 0, got {args.twin_n}")
+    return main(args.json, n=args.n, twin_n=args.twin_n, sample_name=args.sample)
