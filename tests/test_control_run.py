@@ -36,7 +36,7 @@ def fake_run(tmp_path_factory):
 
 
 def test_run_folder_holds_the_resolved_scenario_model_and_summary(fake_run):
-    scn, run, plant, reference = fake_run
+    _, run, plant, reference = fake_run
     for name in ("scenario.json", "coupling.json", "summary.json", "run.rrd"):
         assert (run.folder / name).is_file(), name
     resolved = json.loads((run.folder / "scenario.json").read_text())
@@ -93,10 +93,10 @@ def test_recording_reads_back_with_its_entities_and_values(fake_run):
 
 def test_recording_is_on_disk_while_the_run_goes(tmp_path):
     """Rows are streamed to the file as they are logged: a crash loses nothing already logged."""
-    from control.log import RunLog
+    from control.backend import Limits
     from control.evaluate import MeasuredPlant
     from control.feasible import feasible_set
-    from control.backend import Limits
+    from control.log import RunLog
     from twin.actuation.network import build_network
 
     s = get_sample("4x4")
