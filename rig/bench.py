@@ -59,8 +59,9 @@ def _evaluations(backend: Backend, commands: list[NDArray[np.float64]], warmup: 
     return _time(one, len(commands) - warmup, warmup)
 
 
-def _twin_section(sample_name: str, n: int, seed: int, matrix: NDArray[np.float64]) -> dict[str, Any]:
-    """Direct twin vs HIL twin, the same ``n`` commands each way (plus 3 warm-up)."""
+def _twin_section(sample_name: str, n: int, seed: int) -> dict[str, Any]:
+    """Direct twin vs HIL twin: two identical twins see the same ``n`` commands (plus 3 warm-up),
+    interleaved command by command so that both share the machine's load at each moment."""
     try:
         from control.plants import open_twin_for
         from control.scenario import build_scenario
@@ -69,17 +70,25 @@ def _twin_section(sample_name: str, n: int, seed: int, matrix: NDArray[np.float6
     scn = build_scenario({"sample": sample_name, "seed": seed}, "rig bench", Path("rig-bench.toml"))
     rng = np.random.default_rng(seed + 1)
     commands = _commands(n + 3, get_n_ports(sample_name), rng)
-    with open_twin_for(scn, perturbed=False) as twin:
-        twin.reset()
-        direct_s = _evaluations(twin, commands, 3)
-        twin.reset()
-        with open_hil(twin, sample_name, close_plant=False) as hil:
-            hil_s = _evaluations(hil, commands, 3)
+    direct_s: list[float] = []
+    hil_s: list[float] = []
+    with open_twin_for(scn, perturbed=False) as direct, open_twin_for(scn, perturbed=False) as plant:
+        direct.reset()
+        plant.reset()
+        with open_hil(plant, sample_name, close_plant=False) as hil:
+            for k, v in enumerate(commands):
+                for backend, out in ((direct, direct_s), (hil, hil_s)):
+                    t0 = time.perf_counter()
+                    backend.apply(v)
+                    backend.capture()
+                    if k >= 3:
+                        out.append(time.perf_counter() - t0)
     d, h = _stats_ms(direct_s), _stats_ms(hil_s)
     paired = _stats_ms([b - a for a, b in zip(direct_s, hil_s, strict=True)])
     return {"direct_evaluation": d, "hil_evaluation": h, "hil_minus_direct_paired": paired,
             "hil_added_ms_per_evaluation": paired["median_ms"],
-            "hil_over_direct_ratio": h["median_ms"] / d["median_ms"]}
+            "hil_over_direct_ratio": h["median_ms"] / d["median_ms"],
+            "note": "two identical twins, the same commands, interleaved; HIL volts are 12-bit quantised"}
 
 
 def get_n_ports(sample_name: str) -> int:
@@ -119,7 +128,7 @@ def run_bench(sample_name: str = "4x4", n: int = 500, seed: int = 0, twin_n: int
         "note": "evaluation = apply + capture on a trivial plant; HIL adds set + ping round trips",
     }
     if twin_n > 0:
-        out["twin"] = _twin_section(sample_name, twin_n, seed, matrix)
+        out["twin"] = _twin_section(sample_name, twin_n, seed)
     return out
 
 
