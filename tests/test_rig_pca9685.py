@@ -275,6 +275,11 @@ class DuckI2C:
         in_buffer[in_start:in_end] = bytes(back)
 
 
+def adafruit_duty(count: int) -> int:
+    """Our count (0..4096) as the Adafruit driver's 16-bit duty_cycle."""
+    return 0 if count == 0 else 0xFFFF if count == 4096 else count << 4
+
+
 def test_adafruit_driver_gives_the_same_register_state():
     adafruit_pca9685 = _import_adafruit()
     with EmulatedI2C([0x40, 0x41]) as emu:
@@ -283,7 +288,7 @@ def test_adafruit_driver_gives_the_same_register_state():
         pca = adafruit_pca9685.PCA9685(DuckI2C(bus), address=0x41)
         pca.frequency = 1000
         for ch, c in enumerate(COUNTS):
-            pca.channels[ch].duty_cycle = 0 if c == 0 else 0xFFFF if c == 4096 else c << 4
+            pca.channels[ch].duty_cycle = adafruit_duty(c)
         ours, theirs = emu.chips[0x40], emu.chips[0x41]
         assert theirs.regs[reg.PRE_SCALE] == 5
         for r in [*range(0x00, 0x46), reg.PRE_SCALE]:
@@ -291,3 +296,36 @@ def test_adafruit_driver_gives_the_same_register_state():
         assert ours.output_counts() == theirs.output_counts() == COUNTS
         assert [pca.channels[ch].duty_cycle >> 4 for ch in range(16)][3:9] == COUNTS[3:9]
         bus.close()
+
+
+def test_two_chips_for_32_ports_match_the_adafruit_driver_after_every_update():
+    """8x8: 32 ports on chips 0x40 and 0x41; our array on one emulated bus, the Adafruit driver
+    (one object per chip) on another; registers compared after init and after each update."""
+    adafruit_pca9685 = _import_adafruit()
+    rng = __import__("random").Random(3)
+    updates = [[4096] * 32, list(range(0, 4096, 128)), [rng.choice([0, 1, 4095, 4096, rng.randrange(4097)])
+                                                        for _ in range(32)], [0] * 32]
+    with EmulatedI2C([0x40, 0x41]) as mine, EmulatedI2C([0x40, 0x41]) as theirs:
+        bus_a, bus_b = mine.smbus(), theirs.smbus()
+        arr = PCA9685Array(bus_a, [0x40, 0x41], 1000, initial_counts=updates[0])
+        chips = []
+        for a in (0x40, 0x41):
+            pca = adafruit_pca9685.PCA9685(DuckI2C(bus_b), address=a)
+            pca.frequency = 1000
+            chips.append(pca)
+        for k, counts in enumerate(updates):
+            if k:
+                arr.write(counts)
+            for ch, c in enumerate(counts):
+                chips[ch // 16].channels[ch % 16].duty_cycle = adafruit_duty(c)
+            for a in (0x40, 0x41):
+                ra, rb = mine.chips[a].regs, theirs.chips[a].regs
+                diff = [f"0x{r:02x}" for r in [*range(0x00, 0x46), reg.PRE_SCALE] if ra[r] != rb[r]]
+                assert not diff, f"update {k}, chip 0x{a:02x}: registers {diff} differ"
+            assert mine.output_counts() == theirs.output_counts() == counts
+            assert arr.read() == counts
+        # one 65-byte transaction per chip and update (theirs: one 5-byte write per channel)
+        writes = [w for w in mine.chips[0x41].write_log if w[0] == reg.LED0_ON_L and len(w) > 1]  # not read-backs
+        assert [len(w) for w in writes] == [65] * len(updates)
+        bus_a.close()
+        bus_b.close()
