@@ -9,12 +9,13 @@ run never loads MuJoCo.
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from control.backend import Backend, Limits
+from control.backend import Backend, Frame, Limits
 from control.errors import ConfigError
 from control.feasible import FeasibleSet, feasible_set
 from control.measurement import Measure, truth_measure
@@ -150,3 +151,46 @@ def make_measure(source: str, scn: Scenario, backend: Backend, calibration: Path
 
 def zero_volts(scn: Scenario) -> np.ndarray:
     return np.zeros(get_sample(scn.sample).n_ports)
+
+
+class TruthOnly:
+    """A twin backend whose frames carry ground truth and 8 x 8 grey images instead of renders.
+
+    For ground-truth rehearsals where nobody looks at the pictures (benchmarks of the loops, slow
+    tests): the twin's settle is ~5-10 ms, its stereo render ~0.1 s. Everything else (limits,
+    settling, reset, close) is the wrapped backend's.
+    """
+
+    def __init__(self, inner: Any) -> None:
+        if not hasattr(inner, "node_dz_mm"):
+            raise ConfigError("TruthOnly needs a twin backend (one that knows its true shape)")
+        self.inner = inner
+
+    @property
+    def n_ports(self) -> int:
+        return int(self.inner.n_ports)
+
+    @property
+    def limits(self) -> Limits:
+        return self.inner.limits
+
+    def apply(self, volts: np.ndarray) -> np.ndarray:
+        return np.asarray(self.inner.apply(volts), dtype=float)
+
+    def capture(self) -> Frame:
+        grey = np.full((8, 8, 3), 128, dtype=np.uint8)
+        t = time.monotonic()
+        return Frame(grey, grey, np.asarray(self.inner._volts, dtype=float).copy(), t, t,
+                     self.inner.node_xyz_mm(), self.inner.node_dz_mm())
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def __enter__(self) -> TruthOnly:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
