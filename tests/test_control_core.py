@@ -313,3 +313,23 @@ def test_table_has_the_issue_columns():
     for word in ("controller", "iterations", "evaluations", "max |e|", "RMS e", "wall"):
         assert word in table
     assert "8.12" in table
+
+
+def test_error_report_with_the_projects_surface_carries_the_node_errors_on_the_grid():
+    """The 21 x 21 grid of the 4x4 (0.9 mm pitch) passes through the nodes (+-1.8, +-5.4 mm): there
+    the surface error equals the node error, and a shape equal to its target has no error anywhere."""
+    target = shape_target(S4, "saddle", 0.1)
+    shape = target + 0.09 * np.cos(np.arange(16))
+    rep = shape_error(S4, shape, np.ones(16, dtype=bool), target)
+    assert rep.surface_error.shape == (21, 21) and int(rep.hist_counts.sum()) == 441
+    on_nodes = [4, 8, 12, 16]
+    for k, (x, y) in enumerate(S4.node_xy_mm):
+        i = int(np.argmin(np.abs(rep.surface_x_mm[0] - x)))
+        j = int(np.argmin(np.abs(rep.surface_y_mm[:, 0] - y)))
+        assert i in on_nodes and j in on_nodes
+        assert rep.surface_x_mm[j, i] == pytest.approx(x) and rep.surface_y_mm[j, i] == pytest.approx(y)
+        assert rep.surface_error[j, i] == pytest.approx(rep.node_errors[k], abs=1e-12)
+    # the clamped frame has no error
+    assert np.max(np.abs(rep.surface_error[0])) < 1e-15 and np.max(np.abs(rep.surface_error[:, -1])) < 1e-15
+    exact = shape_error(S4, target, np.ones(16, dtype=bool), target)
+    assert exact.surface_max_abs_error == 0 and exact.hist_counts[len(exact.hist_counts) // 2] == 441
