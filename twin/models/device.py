@@ -94,12 +94,20 @@ def _piece(name: str, pts: list[NDArray[np.float64]], bidx: list[NDArray[np.int6
 
 
 def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), timestep_ms: float = 0.1,
-               damping: float = 0.0, gravity: bool = True) -> tuple[str, list[RodPiece]]:
-    """MJCF text of the device (rods, clamps, crossing connects) and its rod pieces."""
+               damping: float = 0.0, gravity: bool = True,
+               only_chains: tuple[str, ...] | None = None, mass_scale: float = 1.0) -> tuple[str, list[RodPiece]]:
+    """MJCF text of the device (rods, clamps, crossing connects) and its rod pieces.
+
+    ``only_chains`` (e.g. ``("row3",)``) keeps just those rows/columns (for single-beam references);
+    ``mass_scale`` multiplies the rod mass (statics only: edge constraints stiffen with vertex mass,
+    and the caller then applies gravity itself from the true mass).
+    """
     pi = sample.pi
     hw, ht = pi.width_um / 2e3, pi.thickness_um / 2e3
     lam = line_mass_mg_per_mm(sample)
     rods = rod_pieces(sample, ds_mm, cut)
+    if only_chains is not None:
+        rods = [r for r in rods if r.name.split("_")[0] in only_chains]
     g = f"0 0 {-GRAVITY_MM_MS2 if gravity else 0.0}"
     parts = [
         '<mujoco model="metasurface">',
@@ -112,8 +120,9 @@ def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), ti
         length = float(np.linalg.norm(np.diff(rod.points, axis=0), axis=1).sum())
         pins = ([0, 1] if rod.pinned_start else []) + ([n - 2, n - 1] if rod.pinned_end else [])
         pin = f'<pin id="{" ".join(map(str, pins))}"/>' if pins else ""
+        mass = lam * length * mass_scale
         parts.append(
-            f'<flexcomp name="{rod.name}" type="direct" dim="1" rgba="0.85 0.6 0.2 1" mass="{lam * length:.9g}" '
+            f'<flexcomp name="{rod.name}" type="direct" dim="1" rgba="0.85 0.6 0.2 1" mass="{mass:.9g}" '
             f'point="{" ".join(f"{v:.6f}" for v in rod.points.ravel())}" '
             f'element="{" ".join(f"{i} {i + 1}" for i in range(n - 1))}">'
             '<edge equality="true"/>'
@@ -124,6 +133,8 @@ def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), ti
     parts.append("</worldbody>")
     eq = []
     for name in sample.node_names:
+        if only_chains is not None and not _on_rods(sample, rods, name):
+            continue
         row_b, col_b = _node_vertices(sample, rods, name)
         if col_b is not None:
             eq.append(f'<connect body1="{row_b}" body2="{col_b}" anchor="0 0 0"/>')
@@ -131,6 +142,11 @@ def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), ti
         parts += ["<equality>", *eq, "</equality>"]
     parts.append("</mujoco>")
     return "\n".join(parts), rods
+
+
+def _on_rods(sample: Sample, rods: list[RodPiece], node: str) -> bool:
+    xy = np.array(sample.point_mm(node))
+    return any(float(np.linalg.norm(r.points[:, :2] - xy, axis=1).min()) < 1e-6 for r in rods)
 
 
 def _node_vertices(sample: Sample, rods: list[RodPiece], node: str) -> tuple[str, str | None]:

@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from control.errors import ConfigError, DeviceError
 from twin.actuation.field import FieldSpec
 from twin.samples import Sample
+from twin.statics.chord import ChordLaw, phi
 from twin.statics.superelement import Half, build_halves
 
 
@@ -44,6 +45,7 @@ class Reduced:
     load_c: NDArray[np.float64] = field(repr=False)  # (H, 12)
     beam_of: NDArray[np.int64] = field(repr=False)  # (H,)
     mass: sp.csr_matrix = field(repr=False)
+    chord_law: ChordLaw = field(default_factory=ChordLaw)
 
 
 def build_reduced(
@@ -55,6 +57,7 @@ def build_reduced(
     node_joint: str = "pin",
     ds_mm: float = 0.05,
     gravity: bool = True,
+    chord_law: ChordLaw | None = None,
 ) -> Reduced:
     """Condense and assemble. ``point_masses``: (beam name, arc fraction, mass mg)."""
     if node_joint not in ("pin", "rigid"):
@@ -104,6 +107,7 @@ def build_reduced(
         sample, tuple(halves), dof, n_dof, np.array([node_t[n] for n in sample.node_names]),
         np.stack([h.k for h in halves]), np.stack([h.chord for h in halves]),
         np.stack([h.load_per_ma for h in halves]), np.stack([h.load_const for h in halves]), beam_of, mass,
+        chord_law or ChordLaw(),
     )
     return red
 
@@ -125,14 +129,15 @@ def _element_terms(
     c = red.chord + du
     lc = np.linalg.norm(c, axis=1)
     nvec = c / lc[:, None]
-    corr = (lc - l0) - np.einsum("hi,hi->h", e1, du)
+    f_s, d1, d2 = phi(red.chord_law, lc - l0, l0)
+    corr = f_s - np.einsum("hi,hi->h", e1, du)
     qt = q.copy()
     qt[:, 6:9] += e1 * corr[:, None]
     p = np.einsum("hij,hj->hi", red.k, qt)
     energy = 0.5 * np.einsum("hi,hi->h", qt, p) - np.einsum("hi,hi->h", f_e, q)
     cvec = np.zeros_like(q)
-    cvec[:, 0:3] = -(nvec - e1)
-    cvec[:, 6:9] = nvec - e1
+    cvec[:, 0:3] = -(d1[:, None] * nvec - e1)
+    cvec[:, 6:9] = d1[:, None] * nvec - e1
     avec = np.zeros_like(q)
     avec[:, 6:9] = e1
     axial = np.einsum("hi,hi->h", avec, p)
@@ -150,8 +155,11 @@ def _element_terms(
     # geometric stiffness of the chord: tension only (a compressed chord's negative term would make
     # the tangent indefinite; leaving it out keeps every Newton step a descent step and changes
     # only the convergence rate, never the equilibrium, since the gradient is exact)
-    tension = np.maximum(axial, 0.0)
+    # the softening law's curvature term (axial * phi'' * b b^T, b = ds/dq) likewise only where it
+    # is positive
+    tension = np.maximum(axial * d1, 0.0)
     g = (np.eye(3)[None] - nvec[:, :, None] * nvec[:, None, :]) / lc[:, None, None] * tension[:, None, None]
+    g = g + np.maximum(axial * d2, 0.0)[:, None, None] * nvec[:, :, None] * nvec[:, None, :]
     hess[:, 0:3, 0:3] += g
     hess[:, 6:9, 6:9] += g
     hess[:, 0:3, 6:9] -= g
@@ -179,7 +187,7 @@ def solve_static(
     q0: NDArray[np.float64] | None = None,
     *,
     tol_mm: float = 1e-7,
-    max_iter: int = 60,
+    max_iter: int = 200,
 ) -> StaticResult:
     """Equilibrium under the given beam currents (mA, ``sample.beams`` order).
 

@@ -1,0 +1,201 @@
+"""The fine reference: the serpentine beams as MuJoCo 4 flex rods, settled by time stepping.
+
+This is the physics the fast model (``twin.statics``) is checked against, not what the loops use:
+every row and column is one discrete elastic rod (box section of the PI ribbon, rest shape = the
+serpentine, length kept by edge equality constraints), ports pinned, rows and columns tied at the
+crossings; the Lorentz force ``I dl x B(x)`` is recomputed every step from the *current* edge
+directions and positions (a follower load), gravity acts on the rod mass.
+
+Settling criterion (documented, stricter than a motion window): the rod approaches equilibrium as
+one slow exponential (DESIGN.md §7), so every ``check_steps`` the node heights are recorded and the
+limit of the last three records is extrapolated (Aitken's delta-squared, exact for one
+exponential). The run stops when the extrapolated limit moves by less than ``tol_mm`` between two
+checks and the remaining gap (limit - current) is below ``gap_frac`` of the deflection; the answer
+reported is the extrapolated limit, with the gap alongside. A run that hits ``max_steps`` is
+reported as not converged, never silently accepted.
+
+``python -m twin.reference --out tests/data/fine_reference.json`` regenerates the reference data
+that the fast model is tested against (a few minutes on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco
+import numpy as np
+from numpy.typing import NDArray
+
+from twin.actuation.field import FieldSpec, field_at
+from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
+from twin.models.device import _node_vertices, device_xml
+from twin.samples import Sample, get_sample
+from twin.statics.superelement import GRAVITY_MM_MS2
+
+
+@dataclass(frozen=True)
+class FineSettings:
+    """Discretisation and settling settings of the fine reference (mm, ms)."""
+
+    ds_mm: float = 0.1
+    timestep_ms: float = 0.1
+    damping: float = 0.0
+    check_steps: int = 200
+    tol_mm: float = 2e-4
+    gap_frac: float = 0.02
+    max_steps: int = 60_000
+    gravity: bool = True
+    mass_scale: float = 100.0
+
+
+@dataclass(frozen=True)
+class FineResult:
+    """Settled node heights ``node_z_mm`` (K,) (extrapolated limit), the last simulated heights,
+    steps, wall time and whether the criterion was met."""
+
+    node_z_mm: NDArray[np.float64]
+    simulated_z_mm: NDArray[np.float64]
+    steps: int
+    wall_s: float
+    converged: bool
+
+
+class FineModel:
+    """A compiled fine model of ``sample`` with follower Lorentz loads; ``settle(current)``."""
+
+    def __init__(self, sample: Sample, field_spec: FieldSpec, settings: FineSettings = FineSettings(),
+                 cut: tuple[str, ...] = (), only_chains: tuple[str, ...] | None = None):
+        self.sample, self.field_spec, self.settings = sample, field_spec, settings
+        xml, rods = device_xml(sample, ds_mm=settings.ds_mm, cut=cut, timestep_ms=settings.timestep_ms,
+                               damping=settings.damping, gravity=False, only_chains=only_chains,
+                               mass_scale=settings.mass_scale)
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        #: indices (into ``sample.node_names``) of the nodes this model carries, and their bodies
+        self.nodes: list[int] = []
+        bodies: list[int] = []
+        for k, name in enumerate(sample.node_names):
+            try:
+                row_b, _ = _node_vertices(sample, rods, name)
+            except RuntimeError:
+                continue
+            self.nodes.append(k)
+            bodies.append(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, row_b))
+        self._node_body = np.array(bodies)
+        # per rod: vertex body ids (-1 = pinned: no force needed), vertex address, beam per edge
+        self._rods = []
+        for rod in rods:
+            ids = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{rod.name}_{j}")
+                            for j in range(len(rod.points))])
+            free = np.array([b >= 0 and m.body_jntnum[b] == 3 for b in ids])
+            flex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, rod.name)
+            adr = int(m.flex_vertadr[flex])
+            edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
+            self._rods.append((np.where(free, ids, -1), adr, len(rod.points), edge_beam))
+        # gravity from the true mass (the model's mass is scaled up to stiffen the edge constraints)
+        self._weight = np.zeros((m.nbody, 3))
+        if settings.gravity:
+            self._weight[:, 2] = -m.body_mass / settings.mass_scale * GRAVITY_MM_MS2
+
+    def vertex_positions(self) -> list[NDArray[np.float64]]:
+        return [np.array(self.data.flexvert_xpos[adr:adr + n]) for _, adr, n, _ in self._rods]
+
+    def node_z_mm(self) -> NDArray[np.float64]:
+        return np.array(self.data.xpos[self._node_body, 2])
+
+    def _apply_forces(self, beam_current_ma: NDArray[np.float64]) -> None:
+        self.data.xfrc_applied[:, :3] = self._weight
+        self.data.xfrc_applied[:, 3:] = 0.0
+        for (bodies, _, _, edge_beam), pts in zip(self._rods, self.vertex_positions(), strict=True):
+            mid = 0.5 * (pts[1:] + pts[:-1])
+            f = vertex_forces_mn(edge_forces_mn(pts, beam_current_ma[edge_beam], field_at(self.field_spec, mid)))
+            ok = bodies >= 0
+            self.data.xfrc_applied[bodies[ok], :3] += f[ok]
+
+    def settle(self, beam_current_ma: NDArray[np.float64], from_rest: bool = False) -> FineResult:
+        """Step until settled (see module docstring) under beam currents (mA, ``sample.beams`` order)."""
+        s = self.settings
+        if from_rest:
+            mujoco.mj_resetData(self.model, self.data)
+        mujoco.mj_forward(self.model, self.data)
+        cur = np.asarray(beam_current_ma, dtype=float)
+        hist: list[NDArray[np.float64]] = [self.node_z_mm()]
+        z0 = hist[0].copy()
+        limits: list[NDArray[np.float64]] = []
+        t0 = time.perf_counter()
+        steps = 0
+        converged = False
+        limit = hist[0]
+        while steps < s.max_steps:
+            for _ in range(s.check_steps):
+                self._apply_forces(cur)
+                mujoco.mj_step(self.model, self.data)
+            steps += s.check_steps
+            hist.append(self.node_z_mm())
+            if len(hist) < 3:
+                continue
+            a, b, c = hist[-3:]
+            d1, d2 = b - a, c - b
+            den = d2 - d1
+            safe = np.abs(den) > 1e-12
+            # Aitken: c - d2^2 / (d2 - d1); where the motion is not one decaying exponential yet
+            # (ratio outside (0, 1)), fall back to the current value
+            ratio = np.divide(d2, d1, out=np.zeros_like(d2), where=np.abs(d1) > 1e-15)
+            use = safe & (ratio > 0) & (ratio < 0.98)
+            limit = np.where(use, c - np.divide(d2 * d2, den, out=np.zeros_like(d2), where=safe), c)
+            limits.append(limit)
+            if len(limits) < 2:
+                continue
+            scale = max(float(np.abs(limit - z0).max()), 1e-3)
+            moved = float(np.abs(limits[-1] - limits[-2]).max())
+            gap = float(np.abs(limit - c).max())
+            if moved < s.tol_mm and gap < s.gap_frac * scale:
+                converged = True
+                break
+        return FineResult(limit, hist[-1], steps, time.perf_counter() - t0, converged)
+
+
+def beam_currents_for(sample: Sample, chain: str, current_ma: float) -> NDArray[np.float64]:
+    """Currents (mA) with ``current_ma`` along every segment of one row/column chain, 0 elsewhere."""
+    return np.array([current_ma if b.name.split(".")[0] == chain else 0.0 for b in sample.beams])
+
+
+def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5)) -> dict[str, object]:
+    """Fine reference of one beam of the ``1x8-beams`` preset (row 3, no gravity) under several
+    currents, each settled from the previous one (a continuation in load)."""
+    sample = get_sample("1x8-beams")
+    settings = FineSettings(ds_mm=ds_mm, gravity=False, max_steps=150_000)
+    fine = FineModel(sample, FieldSpec(), settings, only_chains=("row3",))
+    k = fine.nodes.index(sample.node_names.index("n3_0"))
+    cases = []
+    for i in currents_ma:
+        r = fine.settle(beam_currents_for(sample, "row3", i))
+        cases.append({"current_ma": i, "node_dz_mm": float(r.node_z_mm[k]), "steps": r.steps,
+                      "wall_s": round(r.wall_s, 1), "converged": r.converged})
+        print(f"ds {ds_mm} mm, {i} mA: {r.node_z_mm[k]:.4f} mm ({r.steps} steps, {r.wall_s:.0f} s)", flush=True)
+    return {"sample": "1x8-beams", "chain": "row3", "node": "n3_0", "settings": settings.__dict__,
+            "cases": cases}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m twin.reference", description=__doc__.split("\n")[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
+    args = p.parse_args(argv)
+    data = {"single_beam": [single_beam_cases(ds) for ds in args.ds]}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(data, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
