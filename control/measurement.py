@@ -54,20 +54,27 @@ def truth_measure(frame: Frame) -> Reading:
     return Reading(dz, np.ones(dz.shape, dtype=bool))
 
 
-def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path) -> Measure:
-    """A stereo measure against a flat reference: resets ``backend``, captures the reference frame,
-    and returns ``measure(frame)`` built on ``control.vision``."""
+def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, reference_frames: int = 4) -> Measure:
+    """A stereo measure against a flat reference: resets ``backend``, captures ``reference_frames``
+    frames of the flat state and averages them into the reference (its noise would otherwise bias
+    every later measurement of a node the same way), and returns ``measure(frame)`` built on
+    ``control.vision``: node displacements (mm) along the sample normal; nodes that are not found,
+    found twice, hidden or inconsistent between the views come back invalid."""
     try:
         from control.vision.calibration import load_calibration
+        from control.vision.collect import average_images
         from control.vision.measure import make_reference, measure
     except ImportError as exc:
         raise ConfigError(
             f"measurement.source = 'vision' needs control.vision ({exc}); use measurement.source = 'truth'"
         ) from None
+    if reference_frames < 1:
+        raise ConfigError(f"vision measure: reference_frames must be >= 1, got {reference_frames}")
     cal = load_calibration(calibration_path)
     backend.reset()
-    flat = backend.capture()
-    ref = make_reference(flat.left, flat.right, cal, sample)
+    flats = [backend.capture() for _ in range(reference_frames)]
+    ref = make_reference(average_images([f.left for f in flats]), average_images([f.right for f in flats]),
+                         cal, sample)
 
     def _measure(frame: Frame) -> ReadingLike:
         m = measure(frame.left, frame.right, cal, ref, sample)

@@ -153,8 +153,8 @@ def refine_centre(
     """Sub-pixel centre of the bright disc near ``xy``: intensity-weighted centroid in a circle of
     1.5 radii + 1.5 px around the current estimate, recentred ``iterations`` times.
 
-    Weights are the intensity above a floor 10% of the way from the window's dark level (10th
-    percentile) to its bright level (90th), so edge pixels count in proportion to their
+    Weights are the intensity above a floor 10% of the way from the first window's dark level
+    (10th percentile) to its bright level (90th), so edge pixels count in proportion to their
     brightness (no thresholding, which would lock the estimate to the pixel grid) while the dark
     pad's noise is left out. Returns None if the window leaves the image, holds no contrast (a
     bright level less than 10 grey levels above the dark one), or the estimate runs off.
@@ -162,26 +162,33 @@ def refine_centre(
     h, w = gray.shape
     rw = 1.5 * radius_px + 1.5
     half = int(np.ceil(rw)) + 1
+    side = 2 * half + 1
     cx, cy = float(xy[0]), float(xy[1])
     x_start, y_start = cx, cy
+    floor = None
+    total = 0.0
     for _ in range(iterations):
         x0, y0 = round(cx) - half, round(cy) - half
-        if x0 < 0 or y0 < 0 or x0 + 2 * half + 1 > w or y0 + 2 * half + 1 > h:
+        if x0 < 0 or y0 < 0 or x0 + side > w or y0 + side > h:
             return None
-        patch = gray[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1]
-        xs = np.arange(x0, x0 + 2 * half + 1, dtype=np.float64) - cx
-        ys = np.arange(y0, y0 + 2 * half + 1, dtype=np.float64) - cy
+        patch = gray[y0 : y0 + side, x0 : x0 + side]
+        xs = np.arange(x0, x0 + side, dtype=np.float64) - cx
+        ys = np.arange(y0, y0 + side, dtype=np.float64) - cy
         inside = (xs[None, :] ** 2 + ys[:, None] ** 2) <= rw * rw
-        vals = patch[inside]
-        lo, hi = np.percentile(vals, (10, 90))
-        if hi - lo < 10.0:
-            return None
-        wgt = np.where(inside, np.clip(patch - np.float32(lo + 0.1 * (hi - lo)), 0.0, None), 0.0)
+        if floor is None:  # the levels of the first window serve all iterations
+            vals = patch[inside]
+            k10, k90 = int(0.1 * (vals.size - 1)), int(0.9 * (vals.size - 1))
+            part = np.partition(vals, (k10, k90))
+            lo, hi = float(part[k10]), float(part[k90])
+            if hi - lo < 10.0:
+                return None
+            floor = np.float32(lo + 0.1 * (hi - lo))
+        wgt = np.where(inside, np.maximum(patch - floor, np.float32(0.0)), np.float32(0.0))
         total = float(wgt.sum())
         if total <= 0:
             return None
-        cx += float((wgt.sum(axis=0) * xs).sum()) / total
-        cy += float((wgt.sum(axis=1) * ys).sum()) / total
+        cx += float(wgt.sum(axis=0) @ xs) / total
+        cy += float(wgt.sum(axis=1) @ ys) / total
         if np.hypot(cx - x_start, cy - y_start) > 2.0 * radius_px + 2.0:
             return None
     return Centre(cx, cy, total)

@@ -7,6 +7,7 @@ path never loads it.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -133,3 +134,11 @@ def _mat_to_quat(rot: NDArray[np.float64]) -> NDArray[np.float64]:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, rot.reshape(-1))
     return q
+
+
+def open_twin_backend(sample: Sample, camera: CameraSpec, seed: int = 0) -> Any:
+    """A :class:`twin.backend.TwinBackend` of ``sample`` seen by ``camera`` (default field, no
+    perturbation), for the vision benchmark and tests."""
+    from twin.backend import open_twin
+
+    return open_twin(sample, camera=camera, seed=seed)
