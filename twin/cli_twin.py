@@ -7,6 +7,7 @@ import json
 import math
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -136,6 +137,22 @@ def _network(args: argparse.Namespace) -> int:
     return 0
 
 
+def _textures_to_files(spec: Any, out: Path) -> None:
+    """MJCF cannot hold in-memory textures: write each as a PNG beside ``out`` and point to it."""
+    import cv2
+
+    for tex in spec.textures:
+        if not len(tex.data):
+            continue
+        img = np.frombuffer(bytes(tex.data), dtype=np.uint8).reshape(tex.height, tex.width, tex.nchannel)
+        name = f"{out.stem}_{tex.name}.png"
+        path = out.with_name(name)
+        if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if tex.nchannel == 3 else img):
+            raise OSError(f"cannot write {path}")
+        tex.file = name
+        tex.data = b""
+
+
 def _export(args: argparse.Namespace) -> int:
     import mujoco
 
@@ -147,13 +164,14 @@ def _export(args: argparse.Namespace) -> int:
     cfg = twin_config(args.sample, parse_assignments(args.set))
     spec, layout = build_device(cfg.sample, cfg.sim.render_ds_mm, cfg.perturbation.cut)
     add_scene(spec, cfg.sample, cfg.camera, layout.node_bodies)
-    spec.compile()
-    xml = spec.to_xml()
+    out = Path(args.out)
     try:
-        with open(args.out, "w") as fh:
-            fh.write(xml)
+        spec.compile()
+        _textures_to_files(spec, out)
+        spec.modelfiledir = str(out.parent.resolve())
+        out.write_text(spec.to_xml())
     except OSError as exc:
-        raise ConfigError(f"--out: cannot write '{args.out}': {exc.strerror}") from None
+        raise ConfigError(f"--out: cannot write '{args.out}': {exc.strerror or exc}") from None
     mujoco.MjModel.from_xml_path(args.out)  # prove that plain MuJoCo loads it
     print(f"wrote {args.out} ({len(layout.rods)} rods, cameras 'left' and 'right')")
     return 0
