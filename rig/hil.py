@@ -84,9 +84,10 @@ class HilBackend:
         return self.plant.capture()
 
     def reset(self) -> None:
-        self.client.safe()
+        ack = self.client.safe()
         self.plant.reset()
-        self._volts = np.zeros(self.n_ports)
+        volts = self.plant_volts(ack)  # the calibration's safe volts (0 V with the shipped table)
+        self._volts = np.asarray(self.plant.apply(volts), dtype=float) if np.any(volts != 0) else volts
 
     def close(self) -> None:
         if self._closed:

@@ -8,7 +8,9 @@ Messages (``type`` field), client -> server:
 
 - ``hello`` ``{version, role: "controller"|"monitor", session: str}``; the server answers
   ``welcome`` ``{version, role, sample, n_ports, port_names, volts_min, volts_max, limits,
-  watchdog_ms, emulated, last_seq}``. One controller at a time; monitors may only read.
+  watchdog_ms, emulated, last_seq}``. One controller at a time (a hello with the current
+  controller's own non-empty session takes the slot over: the same client after a half-open
+  link); monitors may only read.
 - ``set`` ``{seq: int >= 0, volts: [P numbers]}`` -> ``ack`` ``{seq, volts, counts, outputs,
   repeat}``: the quantised volts and the channel counts written (and, with an emulated chip, the
   output-pin duties). A repeated ``seq`` with the same command is acknowledged again (and

@@ -49,6 +49,7 @@ class _Conn:
     peer: str
     role: str | None = None
     close_after: bool = False
+    writer: asyncio.StreamWriter | None = None
 
 
 def _refused(seq: int | None, code: str, reason: str) -> dict[str, Any]:
@@ -123,9 +124,17 @@ class RigServer:
         if not isinstance(session, str) or len(session) > MAX_SESSION_CHARS:
             raise ProtocolError(f"'session' must be a string of at most {MAX_SESSION_CHARS} characters")
         if role == "controller":
-            if self.controller is not None:
+            old = self.controller
+            if old is not None and session and session == self.session:
+                # the same client reconnecting while its old connection looks alive (a half-open
+                # link: no FIN after a network drop): the new connection takes over, state kept
+                self._log(f"metatwin rig: controller session {session!r} moved from {old.peer} to {conn.peer}")
+                old.close_after = True
+                if old.writer is not None:
+                    old.writer.close()
+            elif old is not None:
                 conn.close_after = True
-                return _refused(None, "state", f"another controller is connected ({self.controller.peer})")
+                return _refused(None, "state", f"another controller is connected ({old.peer})")
             self.controller = conn
             if session != self.session:
                 self.session, self.last_seq, self.last_counts = session, None, None
@@ -196,7 +205,7 @@ class RigServer:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             _keepalive(sock)  # a controller that vanished without a FIN still frees its slot
         peer = writer.get_extra_info("peername")
-        conn = _Conn(peer=f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer))
+        conn = _Conn(peer=f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer), writer=writer)
         self.n_connections += 1
         task = asyncio.current_task()
         if task is not None:

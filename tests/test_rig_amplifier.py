@@ -167,7 +167,7 @@ def test_quantisation_never_rounds_outside_the_limits():
     matrix = build_network(sample).current_matrix
     amp = load_config().mapping(16)
     limits = Limits()
-    # 4.0 V is count 1365.33: the nearest count (1365) gives 4.0020 V, above the limit
+    # 4.0 V is count 1365.33: the nearest count (1365) gives 4.0005 V, above the limit
     counts = fit_counts(amp, amp.to_counts(np.full(16, 4.0)), limits, np.zeros((1, 16)))
     assert np.all(amp.to_volts(counts) <= 4.0) and np.all(amp.to_volts(counts) > 4.0 - STEP_V)
     # a command exactly at the current limit stays at or below it after quantisation

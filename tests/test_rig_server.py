@@ -166,6 +166,24 @@ def test_a_second_controller_is_refused(srv):
         assert first.holding() and srv.state()["outputs"] == list(ack.counts)
 
 
+def test_the_same_session_takes_over_a_half_open_controller_connection(srv):
+    stale = raw_controller(srv, "same-client")
+    protocol.send_message(stale, {"type": "set", "seq": 3, "volts": [0.6] * 16})
+    ack = protocol.recv_message(stale)
+    with pytest.raises(DeviceError, match="another controller"):
+        client(srv, session="someone-else")
+    fresh = raw_controller(srv, "same-client")  # the old link never closed: the same session takes over
+    try:
+        assert srv.state()["outputs"] == ack["counts"]  # state kept across the takeover
+        protocol.send_message(fresh, {"type": "ping"})
+        assert protocol.recv_message(fresh) == {"type": "pong", "seq": 3, "safe": False, "holding": True}
+        assert replies_until_close(stale) == []  # the stale connection was closed by the server
+    finally:
+        stale.close()
+        fresh.close()
+    wait_for(lambda: srv.state()["outputs"] == SAFE, 1.0)
+
+
 def test_sigterm_writes_the_safe_state_and_exits_cleanly(srv):
     ctl = client(srv)
     ctl.set_volts(np.full(16, 2.0))
