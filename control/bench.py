@@ -1,10 +1,12 @@
 """``metatwin bench control``: timings of the closed loop (benchmarks, not timed tests).
 
 Always: the model-driven inverse time (median of ``repeats`` solves, s) for the 4x4 and the 8x8
-with a dome target of 0.1 L, on the network-only linear model below (the solve time depends on
-the structure of C and on which limits are active, not on the twin). With ``loops``:
-every scenario in ``scenarios/`` run on the twin with ground-truth measurement, reporting
-evaluations and wall time to converge per controller (minutes).
+with a dome target of 0.1 L, on the coupling C identified on the twin exactly as a run does
+(``lsq``, 3P probes, ground truth; ``model_inverse_<s>_s``), and on the network-only linear model
+below (``model_inverse_<s>_network_s``; no twin needed). The solve time depends on the structure
+and conditioning of C and on which limits are active. With ``loops``: every scenario in
+``scenarios/`` run on the twin with ground-truth measurement and no rendering
+(:class:`control.plants.TruthOnly`), reporting evaluations and wall time per controller (minutes).
 
 The network-only model (no twin) is the linear Lorentz-force response of a grounded graph of
 nodes: forces proportional to the beam currents of the real resistor network, shared by the end
@@ -62,15 +64,35 @@ def time_inverse(sample: Sample, model: LinearModel, repeats: int = 50) -> dict[
             "predicted_max_abs_error": res.max_abs_error, "iterations": float(res.iterations)}
 
 
+def twin_model(sample: Sample) -> LinearModel:
+    """C identified on the unperturbed twin of ``sample`` as a run does (lsq, ground truth)."""
+    from control.coupling import identify
+    from control.evaluate import MeasuredPlant
+    from control.measurement import truth_measure
+    from control.plants import TruthOnly
+    from twin.backend import open_twin
+
+    fs = feasible_set(Limits(), [build_network(sample).current_matrix])
+    with TruthOnly(open_twin(sample)) as twin:
+        plant = MeasuredPlant(twin, truth_measure, fs, np.zeros(sample.n_nodes), sample.length_mm)
+        return identify(plant, fs, sample.name, "lsq", rng=np.random.default_rng(0))
+
+
 def bench_loops(folder: Path, progress: Any) -> list[dict[str, Any]]:
-    """Every scenario of ``folder`` on the twin, ground truth, one row per controller."""
+    """Every scenario of ``folder`` on the twin, ground truth, no renders, one row per controller."""
+    from control.plants import TruthOnly, open_twin_for
     from control.run import run_scenario
     from control.scenario import load_scenario
 
     out = []
     for path in sorted(folder.glob("*.toml")):
         scn = load_scenario(path, {"measurement.source": "truth"})
-        run = run_scenario(scn, backend="twin", out_dir=Path("runs") / f"bench-{scn.name}", progress=progress)
+        if progress is not None:
+            print(f"bench: {scn.name} ...", file=progress, flush=True)
+        with TruthOnly(open_twin_for(scn, perturbed=True)) as plant, \
+                TruthOnly(open_twin_for(scn, perturbed=False)) as reference:
+            run = run_scenario(scn, backend="twin", out_dir=Path("runs") / f"bench-{scn.name}", progress=None,
+                               plant=plant, reference=reference)
         for row in run.summary["controllers"]:
             out.append({"scenario": scn.name, "controller": row["controller"],
                         "evaluations": row["evaluations"], "wall_s": row["wall_s"],
@@ -82,10 +104,12 @@ def main(json_out: bool = False, loops: bool = False, scenarios: str = "scenario
     figures: dict[str, Any] = {}
     for name in ("4x4", "8x8"):
         sample = get_sample(name)
-        t = time_inverse(sample, network_model(sample))
-        figures[f"model_inverse_{name}_s"] = t["median_s"]
-        figures[f"model_inverse_{name}_min_s"] = t["min_s"]
-        figures[f"model_inverse_{name}_iterations"] = t["iterations"]
+        for label, model in (("", twin_model(sample)), ("_network", network_model(sample))):
+            t = time_inverse(sample, model)
+            figures[f"model_inverse_{name}{label}_s"] = t["median_s"]
+            figures[f"model_inverse_{name}{label}_min_s"] = t["min_s"]
+            figures[f"model_inverse_{name}{label}_iterations"] = t["iterations"]
+            figures[f"model_inverse_{name}{label}_predicted_max_abs_error"] = t["predicted_max_abs_error"]
     if loops:
         t0 = time.perf_counter()
         figures["loops"] = bench_loops(Path(scenarios), sys.stderr)

@@ -4,6 +4,8 @@ Minimise ``f(V) = sum_i m_i e_i(V)**2 + reg * |V - prior|**2`` with
 ``e(V) = (u0 + C (V - v0) - u*) / L`` (fractions of L, ``m`` the node mask), over the voltage box
 and ``|A V| <= I_max`` (the resistor network's beam currents), by SLSQP with the analytic
 gradient ``2 G^T (G V + b) + 2 reg (V - prior)`` and constant linear-constraint Jacobians.
+``iterations`` is SLSQP's count: 0 when the bounded least-squares start already meets the current
+limit (it is then the optimum, and SLSQP is skipped).
 
 The tiny ``reg`` (default 1e-8 per V^2) only picks one answer out of the flat directions of C
 (all ports shifted together change nothing): the one nearest ``prior`` (mid-range by default),
@@ -89,22 +91,29 @@ def solve_inverse(model: LinearModel, target_mm: NDArray[np.float64], length_mm:
     prior = feasible.centre_v if prior_v is None else np.asarray(prior_v, dtype=float)
     quad, gm, b = build_quadratic(model, target_mm, length_mm, mask=mask, prior_v=prior, reg=reg)
     bounds = feasible.bounds(lower_v, upper_v)
+    v: NDArray[np.float64] | None = None
+    nit = 0
     if x0 is None:
-        # bounded least squares (BVLS) of the same loss, then shrunk onto the current limit: when
-        # the current limit is inactive this is already the optimum and SLSQP only confirms it
+        # bounded least squares (BVLS) of the same loss: the optimum over the box. When it also
+        # meets the current limit it is the optimum over the feasible set (a subset of the box)
+        # and no SLSQP is needed; otherwise SLSQP starts from it shrunk onto the current limit
         r = np.sqrt(reg)
         aug = np.vstack([gm, r * np.eye(model.n_ports)])
         rhs = np.concatenate([-b, r * prior])
         x0 = so.lsq_linear(aug, rhs, bounds=(bounds.lb, bounds.ub), method="bvls").x
-    start = feasible.shrink(np.clip(np.asarray(x0, dtype=float), bounds.lb, bounds.ub))
-    res = so.minimize(quad.value, start, jac=quad.grad, method="SLSQP", bounds=bounds,
-                      constraints=feasible.slsqp_constraints(),
-                      options={"maxiter": maxiter, "ftol": 1e-16})
-    v = np.clip(np.asarray(res.x, dtype=float), bounds.lb, bounds.ub)
-    if not feasible.is_feasible(v):
-        v = feasible.shrink(v)
-    if quad.value(v) > quad.value(start):
-        v = start  # SLSQP should never lose to its start; keep the better feasible point
+        if feasible.is_feasible(np.asarray(x0, dtype=float)):
+            v = np.clip(np.asarray(x0, dtype=float), bounds.lb, bounds.ub)
+    if v is None:
+        start = feasible.shrink(np.clip(np.asarray(x0, dtype=float), bounds.lb, bounds.ub))
+        res = so.minimize(quad.value, start, jac=quad.grad, method="SLSQP", bounds=bounds,
+                          constraints=feasible.slsqp_constraints(),
+                          options={"maxiter": maxiter, "ftol": 1e-16})
+        nit = int(res.nit)
+        v = np.clip(np.asarray(res.x, dtype=float), bounds.lb, bounds.ub)
+        if not feasible.is_feasible(v):
+            v = feasible.shrink(v)
+        if quad.value(v) > quad.value(start):
+            v = start  # SLSQP should never lose to its start; keep the better feasible point
     pred = model.predict_mm(v)
     m = np.ones(model.n_nodes, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
     e = (pred - np.asarray(target_mm, dtype=float)) / length_mm
@@ -115,5 +124,5 @@ def solve_inverse(model: LinearModel, target_mm: NDArray[np.float64], length_mm:
     msg = ("target reached by the model" if reachable else
            f"target unreachable within the limits: the best feasible answer leaves max |e| = "
            f"{100 * emax:.2f}% of L (RMS {100 * erms:.2f}%)")
-    return InverseResult(v, pred, e, float(np.sum(em**2)), emax, erms, int(res.nit), reachable, msg,
+    return InverseResult(v, pred, e, float(np.sum(em**2)), emax, erms, nit, reachable, msg,
                          time.perf_counter() - t_start)
