@@ -9,6 +9,7 @@ free k2/k3 are not observable and blow up (DESIGN §4).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -58,6 +59,16 @@ class StereoCalibration:
     @property
     def baseline_mm(self) -> float:
         return float(np.linalg.norm(self.T))
+
+    def fingerprint(self) -> str:
+        """A short digest of the camera matrices, distortion, R, T and image size (which
+        calibration a reference was made with)."""
+
+        h = hashlib.sha1()
+        for a in (self.K_left, self.D_left, self.K_right, self.D_right, self.R, self.T):
+            h.update(np.round(np.asarray(a, float), 9).tobytes())
+        h.update(repr(tuple(self.image_size)).encode())
+        return h.hexdigest()[:16]
 
     def camera_centres_mm(self) -> NDArray[np.float64]:
         """(2, 3) centres of the left and right cameras in left-camera coordinates (mm)."""

@@ -44,7 +44,8 @@ class MeasureParams:
     max_residual_px: float = 1.0  # reprojection residual above which a node is inconsistent
     max_grid_scale_error: float = 0.03  # reference grid size vs the sample's, relative
     pad_over_disc: float = 2.3  # side of a marker's dark pad / its disc's diameter (twin markers)
-    min_mass_ratio: float = 0.7  # centroid mass vs the reference's (depth-scaled): below = partly hidden
+    min_mass_ratio: float = 0.7  # centroid mass vs the reference's (depth-scaled), and its inverse: bounds
+    max_score_drop: float = 0.1  # a match this far below the frame's median score: partly hidden
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +69,7 @@ class Reference:
     px_per_mm: float
     mass: F64 = field(default_factory=lambda: np.zeros((2, 0)))
     depth_mm: F64 = field(default_factory=lambda: np.zeros((2, 0)))
+    calibration_id: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,7 +78,8 @@ class Measurement:
     sample normal (NaN where invalid); ``xyz_mm`` (K, 3) node positions in the sample frame;
     ``valid`` (K,) bool; ``residual_px`` (K,) reprojection residual (NaN where not found);
     ``left_px``/``right_px`` (K, 2) found pixels (NaN where not found); ``reasons`` per node
-    ("" when valid); ``frame_error`` explains a frame rejected as a whole, else ""."""
+    ("" when valid); ``frame_error`` explains a frame rejected as a whole, else ""; ``score``
+    (2, K) each view's template match (normalised cross-correlation, 0 where not found)."""
 
     dz_mm: F64
     xyz_mm: F64
@@ -86,7 +89,7 @@ class Measurement:
     right_px: F64
     reasons: tuple[str, ...]
     frame_error: str = ""
-    score: F64 = field(default_factory=lambda: np.zeros(0))
+    score: F64 = field(default_factory=lambda: np.zeros((2, 0)))
 
     @property
     def n_valid(self) -> int:
@@ -143,6 +146,7 @@ def make_reference(
         templates=(templates[0], templates[1]), xyz_cam_mm=xyz, frame_rot=rot, frame_origin_mm=origin,
         xyz_mm=q, residual_px=res, image_size=cal.image_size, grid_scale=scale,
         px_per_mm=pitch_px / pitch_mm, mass=np.array(masses), depth_mm=camera_depths(cal, xyz),
+        calibration_id=cal.fingerprint(),
     )
 
 
@@ -165,6 +169,8 @@ def measure(
     k = sample.n_nodes
     if len(ref.left_px) != k:
         raise MetatwinError(f"measure: reference has {len(ref.left_px)} nodes, sample {sample.name} has {k}")
+    if ref.calibration_id and ref.calibration_id != cal.fingerprint():
+        raise MetatwinError("measure: the reference was made with another calibration; rebuild it with this one")
     segments = _segments(cal, ref, prm, previous)
     pitch = min(sample.pitch_x_mm, sample.pitch_y_mm)
     allowance_px = prm.max_inplane_frac * pitch * ref.px_per_mm
@@ -184,7 +190,7 @@ def measure(
     found = np.full((2, k, 2), np.nan)
     xyz = np.full((k, 3), np.nan)
     residual = np.full(k, np.nan)
-    score = np.zeros(k)
+    score = np.zeros((2, k))
     mass = np.full((2, k), np.nan)
     if pairs:
         lp = np.array([cands[0][i][a].xy for i, a, _ in pairs])
@@ -205,7 +211,7 @@ def measure(
             found[0, i], found[1, i] = lp[pick], rp[pick]
             xyz[i], residual[i] = q[pick], err[pick]
             _, a, b = pairs[pick]
-            score[i] = min(cands[0][i][a].score, cands[1][i][b].score)
+            score[:, i] = cands[0][i][a].score, cands[1][i][b].score
             mass[:, i] = cands[0][i][a].mass, cands[1][i][b].mass
             if ok_rows.size > 1 and np.ptp(q[ok_rows, 2]) > 0.25 * pitch:
                 reasons[i] = f"marker found twice (consistent matches {np.ptp(q[ok_rows, 2]):.2f} mm apart in dz)"
@@ -214,7 +220,7 @@ def measure(
                               "wrong match?")
             elif not ok_rows.size:
                 reasons[i] = f"inconsistent between views (residual {err[pick]:.2f} px > {prm.max_residual_px})"
-    reasons = _occlusions(cal, ref, prm, sample, xyz, found, mass, reasons)
+    reasons = _occlusions(cal, ref, prm, sample, xyz, found, mass, score, reasons)
     ok = np.isfinite(residual)
     frame_error = ""
     if ok.any() and float(np.nanmedian(residual)) > prm.max_residual_px:
@@ -243,12 +249,14 @@ def camera_depths(cal: StereoCalibration, xyz_cam_mm: F64) -> F64:
 
 def _occlusions(
     cal: StereoCalibration, ref: Reference, prm: MeasureParams, sample: Sample, xyz: F64, found: F64,
-    mass: F64, reasons: list[str],
+    mass: F64, score: F64, reasons: list[str],
 ) -> list[str]:
     """Flag nodes whose disc is (partly) hidden in a view: behind the dark pad of a node nearer to
-    that camera (predicted from the triangulated positions and the marker geometry), or dimmer
-    than the reference marker scaled to its depth (an unknown occluder). ``xyz`` (K, 3) sample
-    frame mm, ``found`` (2, K, 2) px, ``mass`` (2, K); returns the updated reasons."""
+    that camera (predicted from the triangulated positions and the marker geometry); or by an
+    unknown occluder, seen as a template match well below the frame's median, or a centroid mass
+    (brightness x area) far from the reference marker's scaled to its depth. ``xyz`` (K, 3)
+    sample frame mm, ``found`` (2, K, 2) px, ``mass`` (2, K), ``score`` (2, K); returns the
+    updated reasons."""
     out = list(reasons)
     ok = np.isfinite(xyz[:, 0])
     if not ok.any():
@@ -263,13 +271,17 @@ def _occlusions(
                & np.all(gap < reach[..., None], axis=2))
         np.fill_diagonal(hit, False)
         ratio = mass[v] / (ref.mass[v] * (ref.depth_mm[v] / depth[v]) ** 2)
+        typical = float(np.median(score[v][ok]))
         for i in np.flatnonzero(ok):
             if out[i]:
                 continue
             if hit[i].any():
                 j = int(np.flatnonzero(hit[i])[np.argmin(np.hypot(*gap[i, hit[i]].T))])
                 out[i] = f"hidden behind {sample.node_names[j]} in the {VIEWS[v]} view"
-            elif ratio[i] < prm.min_mass_ratio:
+            elif score[v][i] < typical - prm.max_score_drop:
+                out[i] = (f"partly hidden or deformed in the {VIEWS[v]} view (match {score[v][i]:.2f}, "
+                          f"median of the frame {typical:.2f})")
+            elif not prm.min_mass_ratio <= ratio[i] <= 1.0 / prm.min_mass_ratio:
                 out[i] = (f"partly hidden in the {VIEWS[v]} view (marker {ratio[i]:.0%} as bright as in "
                           "the reference)")
     return out
