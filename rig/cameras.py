@@ -115,13 +115,15 @@ def open_capture(
 class StereoCamera:
     """Two captures used as a stereo pair; a context manager that releases both.
 
-    ``sizes``: the (width, height) in px each camera must deliver (``None``: any); ``rewind``:
+    ``sizes``: the (width, height) in px each camera must deliver (``None``, or a ``None``
+    dimension: any); ``rewind``:
     at the end of a recording (a grab fails), seek both to frame 0 once and grab again (replay).
     """
 
     def __init__(self, left: VideoCaptureLike, right: VideoCaptureLike,
                  clock: Callable[[], float] = time.monotonic, *,
-                 sizes: tuple[tuple[int, int] | None, tuple[int, int] | None] = (None, None),
+                 sizes: tuple[tuple[int | None, int | None] | None, tuple[int | None, int | None] | None]
+                 = (None, None),
                  names: tuple[str, str] = ("left", "right"), rewind: bool = False) -> None:
         self._left, self._right = left, right
         self._clock = clock
@@ -157,9 +159,11 @@ class StereoCamera:
             raise DeviceError(f"camera {self._names[0] if not got_l else self._names[1]}: retrieve failed")
         left, right = _to_rgb(img_l, self._names[0]), _to_rgb(img_r, self._names[1])
         for img, size, name in ((left, self._sizes[0], self._names[0]), (right, self._sizes[1], self._names[1])):
-            if size is not None and (img.shape[1], img.shape[0]) != size:
+            if size is not None and any(want is not None and want != got
+                                        for want, got in zip(size, (img.shape[1], img.shape[0]), strict=True)):
+                asked = "x".join("any" if d is None else str(d) for d in size)
                 raise DeviceError(f"camera {name} delivers {img.shape[1]}x{img.shape[0]} px, asked for "
-                                  f"{size[0]}x{size[1]} (width/height)")
+                                  f"{asked} (width x height)")
         self.frames += 1
         return StereoShot(left, right, t_l, t_r)
 
@@ -178,11 +182,9 @@ class StereoCamera:
         self.close()
 
 
-def _size(spec: CameraSpec) -> tuple[int, int] | None:
+def _size(spec: CameraSpec) -> tuple[int | None, int | None] | None:
     if spec.width is None and spec.height is None:
         return None
-    if spec.width is None or spec.height is None:
-        raise ConfigError(f"camera {spec.source!r}: give both width and height, or neither")
     return (spec.width, spec.height)
 
 

@@ -74,7 +74,7 @@ def test_wrong_size_unopened_camera_and_bad_specs():
     log: list = []
     with open_stereo(CameraSpec(0, 1920, 1080), CameraSpec(1, 1920, 1080),
                      factory=lambda s: FakeCapture(str(s), log)) as cam:
-        with pytest.raises(DeviceError, match=r"camera left 0 delivers 64x48 px, asked for 1920x1080"):
+        with pytest.raises(DeviceError, match=r"camera left 0 delivers 64x48 px, asked for 1920x1080 \(width x"):
             cam.capture()
     left = FakeCapture("0", log)
     with pytest.raises(DeviceError, match="camera 1 could not be opened"):
@@ -83,8 +83,10 @@ def test_wrong_size_unopened_camera_and_bad_specs():
     assert left.released  # the left camera is not leaked
     with pytest.raises(ConfigError, match=r"camera\.width must be a positive int"):
         CameraSpec(0, width=0)
-    with pytest.raises(ConfigError, match="give both width and height"):
-        open_stereo(CameraSpec(0, width=640), CameraSpec(1), factory=lambda s: FakeCapture(str(s), log))
+    with open_stereo(CameraSpec(0, width=64), CameraSpec(1, height=50),
+                     factory=lambda s: FakeCapture(str(s), log)) as cam:
+        with pytest.raises(DeviceError, match=r"camera right 1 delivers 64x48 px, asked for anyx50"):
+            cam.capture()
     cam = StereoCamera(FakeCapture("a", log), FakeCapture("b", log))
     cam.close()
     with pytest.raises(DeviceError, match="closed"):
