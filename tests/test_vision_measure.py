@@ -171,9 +171,9 @@ def test_a_wrong_calibration_is_detected(clean: Rig) -> None:
     moved = replace(clean.cal, R=tilt @ clean.cal.R, T=tilt @ clean.cal.T)
     other = ideal_calibration(replace(clean.camera, fovy_deg=1.1 * clean.camera.fovy_deg))
     flat_l, flat_r, _ = clean.frame(np.zeros(SAMPLE.n_nodes))
-    with pytest.raises(MetatwinError, match="residual .* swapped cameras or wrong calibration"):
+    with pytest.raises(MetatwinError, match=r"residual .* swapped cameras or wrong calibration"):
         make_reference(flat_l, flat_r, moved, SAMPLE)
-    with pytest.raises(MetatwinError, match="grid is 1.10.x the size of sample 4x4's; wrong calibration"):
+    with pytest.raises(MetatwinError, match=r"grid is 1\.10.x the size of sample 4x4's; wrong calibration"):
         make_reference(flat_l, flat_r, other, SAMPLE)
     left, right, _ = clean.frame(np.random.default_rng(5).uniform(-2.0, 2.0, SAMPLE.n_nodes))
     ref_moved = replace(clean.ref, calibration_id=moved.fingerprint())
@@ -223,7 +223,7 @@ def test_surface_is_441_points_through_the_nodes_and_zero_at_the_clamps() -> Non
     for edge in (z[0], z[-1], z[:, 0], z[:, -1]):
         np.testing.assert_allclose(edge, 0.0, atol=1e-12)
     assert z.max() <= dz.max() + 1e-12 and z.min() >= dz.min() - 1e-12  # no overshoot between nodes
-    xs, ys, z6 = interpolate_surface(SAMPLE, dz, n=6)  # a grid through the nodes (pitch 3.6 mm)
+    xs, _, z6 = interpolate_surface(SAMPLE, dz, n=6)  # a grid through the nodes (pitch 3.6 mm)
     np.testing.assert_allclose(z6[1:5, 1:5].ravel(), dz, atol=1e-12)
     np.testing.assert_allclose(xs[1, 1:5], SAMPLE.node_xy_mm[:4, 0])
 
