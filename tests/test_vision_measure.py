@@ -8,6 +8,7 @@ detection and triangulation; ``test_vision_calibration`` measures with calibrate
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import replace
 
 import cv2
@@ -80,7 +81,7 @@ def _errors(rig: Rig, n_frames: int, seed: int) -> tuple[np.ndarray, int]:
     return np.concatenate(errs), n
 
 
-def test_clean_1280x720_heights_within_5um_rms_over_5mm(clean: Rig, record_property: pytest.RecordProperty) -> None:
+def test_clean_1280x720_heights_within_5um_rms_over_5mm(clean: Rig, record_property: Callable[[str, object], None]) -> None:
     err, n = _errors(clean, 6, seed=1)
     rms = float(np.sqrt(np.mean(err**2)))
     record_property("clean_dz_rms_mm", rms)
@@ -90,7 +91,7 @@ def test_clean_1280x720_heights_within_5um_rms_over_5mm(clean: Rig, record_prope
 
 
 def test_default_noise_errors_are_noise_limited_and_unbiased(
-    clean: Rig, noisy: Rig, record_property: pytest.RecordProperty
+    clean: Rig, noisy: Rig, record_property: Callable[[str, object], None]
 ) -> None:
     err, n = _errors(noisy, 10, seed=2)
     clean_err, _ = _errors(clean, 2, seed=3)
