@@ -81,7 +81,9 @@ def _errors(rig: Rig, n_frames: int, seed: int) -> tuple[np.ndarray, int]:
     return np.concatenate(errs), n
 
 
-def test_clean_1280x720_heights_within_5um_rms_over_5mm(clean: Rig, record_property: Callable[[str, object], None]) -> None:
+def test_clean_1280x720_heights_within_5um_rms_over_5mm(
+    clean: Rig, record_property: Callable[[str, object], None]
+) -> None:
     err, n = _errors(clean, 6, seed=1)
     rms = float(np.sqrt(np.mean(err**2)))
     record_property("clean_dz_rms_mm", rms)
