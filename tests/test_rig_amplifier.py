@@ -118,7 +118,7 @@ def test_channel_section_errors(tmp_path):
     with pytest.raises(ConfigError, match=r"\[channel.40\]: expected a channel number in 0\.\.31"):
         parse_config(data, "lab.toml")
     data["channel"] = {"2": {"counts": [0, 4096], "volts": [6, 0], "gain": 2}}
-    with pytest.raises(ConfigError, match="channel.2.gain is unknown"):
+    with pytest.raises(ConfigError, match=r"channel\.2\.gain is unknown"):
         parse_config(data, "lab.toml")
     bad = tmp_path / "cal.toml"
     bad.write_text("[pca9685\naddresses = 1\n")
@@ -126,7 +126,7 @@ def test_channel_section_errors(tmp_path):
         load_config(bad)
     with pytest.raises(ConfigError, match="cannot read the rig calibration file"):
         load_config(tmp_path / "missing.toml")
-    with pytest.raises(ConfigError, match="2 chip.* 48 ports need 3"):
+    with pytest.raises(ConfigError, match=r"2 chip.* 48 ports need 3"):
         load_config().chips_for(48)
 
 
