@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -64,16 +65,17 @@ class StereoRenderer:
         return np.asarray(self._renderer.render(), dtype=np.uint8)
 
     def render_view(self, data: mujoco.MjData, name: str, frames: int = 1) -> Image:
-        """One camera's (H, W, 3) RGB uint8 frame, sensor model applied; ``frames`` > 1 averages
-        that many exposures of the (still) scene, each with its own noise, as a calibration of a
-        board held still does."""
+        """One camera's (H, W, 3) RGB uint8 frame, sensor model applied; ``frames`` > 1 gives the
+        mean of that many exposures of the (still) scene, as a calibration of a board held still
+        does. The mean of N exposures has the statistics of one exposure with N times the full
+        well and sqrt(N) times the read noise (variance (S + r^2)/N), so it is drawn as that,
+        at the cost of one frame."""
         ideal = self.render_ideal(data, name)
-        if frames <= 1:
-            return apply_sensor(ideal, self.camera, self.rng, self._distortion_map)
-        acc = np.zeros(ideal.shape, np.float32)
-        for _ in range(frames):
-            acc += apply_sensor(ideal, self.camera, self.rng, self._distortion_map)
-        return np.asarray(np.rint(acc / np.float32(frames)), dtype=np.uint8)
+        camera = self.camera
+        if frames > 1 and not camera.clean:
+            camera = replace(camera, full_well_e=camera.full_well_e * frames,
+                             read_noise_e=camera.read_noise_e * math.sqrt(frames))
+        return apply_sensor(ideal, camera, self.rng, self._distortion_map)
 
     def render(self, data: mujoco.MjData, frames: int = 1) -> tuple[Image, Image]:
         """(left, right) RGB uint8 frames of the current state (call ``mj_forward`` first);
@@ -129,11 +131,11 @@ def apply_sensor(
     img: Any = ideal
     if dmap is not None:
         img = cv2.remap(img, dmap[0], dmap[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    e_per_level = np.float32(camera.full_well_e / 255.0)  # electrons per output grey level
     if camera.blur_px > 0:  # blurred in 8 bits (4x faster; rounding is << the noise)
         img = cv2.GaussianBlur(img, (0, 0), camera.blur_px)
-    level: Any = np.asarray(img, np.float32)
-    level *= np.float32(camera.exposure)  # grey levels of the exposed signal (white = 255 x exposure)
+    level_lut, sigma_lut = _sensor_luts(camera)
+    level: Any = cv2.LUT(img, level_lut)  # grey levels of the exposed signal (white = 255 x exposure)
+    sigma: Any = cv2.LUT(img, sigma_lut)  # shot + read noise (grey levels) at that signal
     h, w = img.shape[:2]
     z: Any = np.empty((h, w), np.float32)
     cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
@@ -141,12 +143,18 @@ def apply_sensor(
     if camera.noise_corr_px > 0:
         z = cv2.GaussianBlur(z, (0, 0), camera.noise_corr_px)
         z *= np.float32(_corr_gain(camera.noise_corr_px))
-    # sigma (grey levels) = sqrt(signal_e + read_e^2) / (electrons per level)
-    sigma: Any = cv2.sqrt(level * e_per_level + np.float32(camera.read_noise_e**2))
-    sigma /= e_per_level
-    level += cv2.multiply(sigma, cv2.merge([z, z, z]))
+    level = cv2.add(level, cv2.multiply(sigma, cv2.merge([z, z, z])))
     _, level = cv2.threshold(level, 0.0, 0.0, cv2.THRESH_TOZERO)  # negatives -> 0
     return np.asarray(cv2.convertScaleAbs(level), dtype=np.uint8)  # rounded, saturated at 255
+
+
+def _sensor_luts(camera: CameraSpec) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """Per input grey level (256,): the exposed signal (grey levels) and its noise sigma (grey
+    levels): sqrt(signal_e + read_e^2) / (electrons per level), full well = 255 levels."""
+    e_per_level = camera.full_well_e / 255.0
+    level = np.arange(256, dtype=np.float64) * camera.exposure
+    sigma = np.sqrt(level * e_per_level + camera.read_noise_e**2) / e_per_level
+    return level.astype(np.float32), sigma.astype(np.float32)
 
 
 def _corr_gain(sigma_px: float) -> float:
