@@ -140,9 +140,9 @@ def test_poor_calibrations_are_refused_with_the_reason(
         calibrate_stereo(pairs[:6], BoardSpec(), limits=CalibrationLimits(max_rms_px=0.01))
     with pytest.raises(MetatwinError, match="found in both views of only 3 of 3 pairs; need at least 6"):
         calibrate_stereo(pairs[:3], BoardSpec())
-    with pytest.raises(MetatwinError, match="cover only .* of the image"):
+    with pytest.raises(MetatwinError, match=r"cover only .* of the image"):
         check_calibration(calibrated, CalibrationLimits(min_coverage=0.9), tilt_deg=40.0)
-    with pytest.raises(MetatwinError, match="board orientations span only 5.0°"):
+    with pytest.raises(MetatwinError, match=r"board orientations span only 5\.0°"):
         check_calibration(calibrated, CalibrationLimits(), tilt_deg=5.0)
     blank = np.zeros_like(pairs[0][0])
     with pytest.raises(MetatwinError, match="found in both views of only 0 of 6"):
