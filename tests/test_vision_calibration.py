@@ -120,7 +120,7 @@ def test_the_world_frame_never_flips(camera: CameraSpec, pairs: list[tuple[np.nd
     r_wc, t_wc = _world_to_cam(camera, "left")
     obj = BoardSpec().object_points()
     for (left, _), (pos, quat) in zip(pairs, poses, strict=True):
-        corners = detect_corners(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), BoardSpec())
+        corners = detect_corners(np.asarray(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), np.uint8), BoardSpec())
         assert corners is not None
         ok, rvec, tvec = cv2.solvePnP(obj, corners, ideal.K_left, None)
         assert ok
