@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from control.backend import Limits, check_limits
 from control.errors import ConfigError
 
 
@@ -22,6 +23,13 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--from-flat", action="store_true", help="start from the 0 V state (default: warm)")
     p.add_argument("--save-frames", metavar="DIR", help="also render left.png, right.png, truth.json")
     p.set_defaults(func=_settle)
+    p = sub.add_parser("response", help="time response of the twin to a voltage step")
+    _common(p)
+    p.add_argument("--from-volts", default=None, help="volts before the step (default all 0)")
+    p.add_argument("--duration-ms", type=float, default=150.0)
+    p.add_argument("--dt-ms", type=float, default=0.25)
+    p.add_argument("--zeta", type=float, default=None, help="damping ratio at the first mode (default 0.3)")
+    p.set_defaults(func=_response)
     p = sub.add_parser("network", help="resistor network: node potentials and beam currents")
     _common(p)
     p.set_defaults(func=_network)
@@ -106,6 +114,36 @@ def _settle(args: argparse.Namespace) -> int:
     lines = [f"{n}  {z:+.4f} mm" for n, z in zip(cfg.sample.node_names, dz, strict=True)]
     lines.append(f"max current {sol.max_current_ma:.3f} mA; {stats.iterations} Newton steps in "
                  f"{stats.wall_s * 1e3:.1f} ms (model built in {build_s:.2f} s)")
+    _emit(args, out, lines)
+    return 0
+
+
+def _response(args: argparse.Namespace) -> int:
+    from twin.actuation.network import build_network
+    from twin.dynamics import Damping, step_response
+    from twin.statics.solver import build_reduced
+
+    cfg = _config(args)
+    volts = parse_volts(args.volts, cfg.sample.n_ports)
+    before = parse_volts(args.from_volts, cfg.sample.n_ports)
+    damping = Damping() if args.zeta is None else Damping(zeta=args.zeta)
+    net = build_network(cfg.sample, cut=cfg.perturbation.cut)
+    for v in (before, volts):
+        check_limits(v, Limits(), net.current_matrix, cfg.sample.n_ports)
+    p = cfg.perturbation
+    red = build_reduced(cfg.sample, cfg.field, cut=p.cut, point_masses=p.point_masses,
+                        node_joint=cfg.sim.node_joint, ds_mm=cfg.sim.ds_mm, gravity=cfg.sim.gravity)
+    t0 = time.perf_counter()
+    r = step_response(red, net.current_matrix @ before, net.current_matrix @ volts, args.duration_ms,
+                      args.dt_ms, damping)
+    out = {
+        "sample": cfg.sample.name, "nodes": list(cfg.sample.node_names), "zeta": damping.zeta,
+        "f1_hz": r.f1_hz, "rise90_ms": r.rise90_ms, "settle5_ms": r.settle5_ms,
+        "final_dz_mm": r.final_dz_mm.tolist(), "t_ms": r.t_ms.tolist(),
+        "node_dz_mm": r.node_dz_mm.round(6).tolist(), "wall_s": time.perf_counter() - t0,
+    }
+    lines = [f"first mode {r.f1_hz:.1f} Hz, damping ratio {damping.zeta}",
+             f"90% rise {r.rise90_ms:.1f} ms, within 5% after {r.settle5_ms:.1f} ms"]
     _emit(args, out, lines)
     return 0
 

@@ -181,6 +181,38 @@ def element_loads(red: Reduced, beam_current_ma: NDArray[np.float64]) -> NDArray
     return red.load_ma * beam_current_ma[red.beam_of][:, None] + red.load_c
 
 
+class Assembler:
+    """Total potential energy, gradient (mN / mN mm) and sparse tangent of the whole model for fixed
+    element loads ``f_e`` (H, 12)."""
+
+    def __init__(self, red: Reduced, f_e: NDArray[np.float64]):
+        self.red, self.f_e = red, f_e
+        idx = red.dof
+        self._ok = idx >= 0
+        rows = np.repeat(idx[:, :, None], 12, axis=2)
+        cols = np.repeat(idx[:, None, :], 12, axis=1)
+        self._okm = (rows >= 0) & (cols >= 0)
+        self._rc = (rows[self._okm], cols[self._okm])
+
+    def gather(self, qg: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = np.zeros(self.red.dof.shape)
+        out[self._ok] = qg[self.red.dof[self._ok]]
+        return out
+
+    def energy(self, qg: NDArray[np.float64]) -> float:
+        e, _, _ = _element_terms(self.red, self.gather(qg), self.f_e, False)
+        return float(e.sum())
+
+    def terms(self, qg: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], sp.csc_matrix]:
+        """Energy, gradient (n_dof,) and tangent (n_dof, n_dof) at ``qg``."""
+        energy_e, grad_e, hess_e = _element_terms(self.red, self.gather(qg), self.f_e, True)
+        assert hess_e is not None
+        n = self.red.n_dof
+        grad = np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=n)
+        hmat = sp.csc_matrix((hess_e[self._okm], self._rc), shape=(n, n))
+        return float(energy_e.sum()), grad, hmat
+
+
 def solve_static(
     red: Reduced,
     beam_current_ma: NDArray[np.float64],
@@ -197,30 +229,13 @@ def solve_static(
     """
     f_e = element_loads(red, np.asarray(beam_current_ma, dtype=float))
     q = np.zeros(red.n_dof) if q0 is None else np.array(q0, dtype=float)
-    idx = red.dof
-    ok = idx >= 0
-    rows = np.repeat(idx[:, :, None], 12, axis=2)
-    cols = np.repeat(idx[:, None, :], 12, axis=1)
-    okm = (rows >= 0) & (cols >= 0)
-    r_idx, c_idx = rows[okm], cols[okm]
-
-    def gather(qg: NDArray[np.float64]) -> NDArray[np.float64]:
-        out = np.zeros(idx.shape)
-        out[ok] = qg[idx[ok]]
-        return out
-
-    def total(qg: NDArray[np.float64]) -> float:
-        e, _, _ = _element_terms(red, gather(qg), f_e, False)
-        return float(e.sum())
-
+    asm = Assembler(red, f_e)
+    total = asm.energy
     step = np.inf
     res = np.inf
     for it in range(1, max_iter + 1):
-        energy_e, grad_e, hess_e = _element_terms(red, gather(q), f_e, True)
-        assert hess_e is not None
-        grad = np.bincount(idx[ok], weights=grad_e[ok], minlength=red.n_dof)
+        e0, grad, hmat = asm.terms(q)
         res = float(np.abs(grad).max())
-        hmat = sp.csc_matrix((hess_e[okm], (r_idx, c_idx)), shape=(red.n_dof, red.n_dof))
         try:
             dq = -spla.spsolve(hmat, grad)
         except RuntimeError as exc:  # singular tangent
@@ -229,7 +244,6 @@ def solve_static(
             # indefinite/singular tangent (buckling): fall back to a damped step
             hmat = hmat + sp.identity(red.n_dof, format="csc") * float(np.abs(hmat.diagonal()).max()) * 1e-6
             dq = -spla.spsolve(hmat, grad)
-        e0 = float(energy_e.sum())
         alpha = 1.0
         slope = float(grad @ dq)
         big = float(np.abs(dq).max()) > 1e-4  # line search only far from the solution
