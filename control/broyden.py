@@ -85,7 +85,7 @@ def run_broyden(plant: MeasuredPlant, model: LinearModel, x0: np.ndarray, config
         local = LinearModel(model.sample_name, jac, cur.applied_v, np.where(cur.valid, cur.dz_mm, 0.0))
         step = solve_inverse(local, plant.target_mm, plant.length_mm, plant.feasible, mask=cur.valid,
                              lower_v=cur.applied_v - trust, upper_v=cur.applied_v + trust,
-                             prior_v=cur.applied_v, x0=cur.applied_v)
+                             prior_v=cur.applied_v)
         if float(np.max(np.abs(step.volts - cur.applied_v))) < 0.5 * config.min_step_v:
             reason = "the local model sees no better feasible point"
             break

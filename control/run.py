@@ -88,8 +88,8 @@ def run_controller(name: str, plant: MeasuredPlant, scn: Scenario, model: Linear
     if name == "model":
         t0 = time.perf_counter()
         ev = plant.evaluate(inverse.volts)
-        return LoopResult("model", ev, inverse.iterations, 1, inverse.wall_s + time.perf_counter() - t0,
-                          inverse.message)
+        # one design applied once; the solver's own count is in the summary's "model" section
+        return LoopResult("model", ev, 1, 1, inverse.wall_s + time.perf_counter() - t0, inverse.message)
     if name == "experiment":
         return run_experiment(plant, plant.feasible.centre_v, scn.experiment)
     if name == "hybrid":
@@ -173,6 +173,7 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
             log.text(f"model-driven inverse: {inverse.message} ({1e3 * inverse.wall_s:.2f} ms)")
             summary["model"] = {"description": model.describe(), "rank": model.rank(),
                                 "condition": model.condition(), "inverse_s": inverse.wall_s,
+                                "inverse_slsqp_iterations": inverse.iterations,
                                 "predicted_max_abs_error": inverse.max_abs_error,
                                 "reachable": inverse.reachable, "message": inverse.message}
             sink = _Sinks(log, Progress(progress))
