@@ -16,7 +16,7 @@ from control.backend import Limits, check_limits
 from control.errors import ConfigError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     """Add the twin's subcommands to the ``metatwin`` parser."""
     p = sub.add_parser("settle", help="steady state of the twin under port voltages")
     _common(p)
@@ -199,7 +199,7 @@ def _export(args: argparse.Namespace) -> int:
     from twin.models.scene import add_scene
     from twin.overrides import parse_assignments
 
-    cfg = twin_config(args.sample, parse_assignments(args.set))
+    cfg: Any = twin_config(args.sample, parse_assignments(args.set))
     spec, layout = build_device(cfg.sample, cfg.sim.render_ds_mm, cfg.perturbation.cut)
     add_scene(spec, cfg.sample, cfg.camera, layout.node_bodies)
     out = Path(args.out)

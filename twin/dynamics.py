@@ -117,7 +117,7 @@ def step_response(
         v = v + 0.5 * dt_ms * (a + acc)
         q, a = x, acc
         out[n] = q[nodes] - q0[nodes]
-    t = np.arange(n_steps + 1) * dt_ms
+    t = np.arange(n_steps + 1, dtype=np.float64) * dt_ms
     final = q_end[nodes] - q0[nodes]
     j = int(np.argmax(np.abs(final)))
     fj = float(final[j])

@@ -39,8 +39,7 @@ def serpentine_centerline(spec: SerpentineSpec, chord_mm: float, arc_pts: int = 
     """
     r, n = spec.turn_radius_mm, spec.n_turns
     if n == 0:
-        pts = np.array([[0.0, 0.0], [chord_mm, 0.0]])
-        return Centerline(pts, chord_mm)
+        return Centerline(np.array([[0.0, 0.0], [chord_mm, 0.0]]), chord_mm)
     span = 2.0 * r * (n + 1)
     lead = (chord_mm - span) / 2.0
     if lead < spec.lead_mm - 1e-9:

@@ -94,11 +94,11 @@ def build_reduced(
 
     halves: list[Half] = []
     dofs: list[list[int]] = []
-    for beam, (ha, hb) in zip(sample.beams, pairs, strict=True):
+    for seg, (ha, hb) in zip(sample.beams, pairs, strict=True):
         mid_a = new(6)
-        mid_b = new(6) if beam.name in cut else mid_a
+        mid_b = new(6) if seg.name in cut else mid_a
         halves += [ha, hb]
-        dofs += [point_dofs(beam.start, beam.axis) + mid_a, mid_b + point_dofs(beam.end, beam.axis)]
+        dofs += [point_dofs(seg.start, seg.axis) + mid_a, mid_b + point_dofs(seg.end, seg.axis)]
     dof = np.array(dofs, dtype=np.int64)
     beam_of = np.array([h.beam for h in halves], dtype=np.int64)
     n_dof = counter[0]
@@ -208,7 +208,7 @@ class Assembler:
         energy_e, grad_e, hess_e = _element_terms(self.red, self.gather(qg), self.f_e, True)
         assert hess_e is not None
         n = self.red.n_dof
-        grad = np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=n)
+        grad = np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=n).astype(np.float64)
         hmat = sp.csc_matrix((hess_e[self._okm], self._rc), shape=(n, n))
         return float(energy_e.sum()), grad, hmat
 
