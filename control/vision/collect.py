@@ -45,6 +45,12 @@ def average_images(images: Sequence[Image]) -> Image:
     return np.asarray(np.rint(acc / len(images)), dtype=np.uint8)
 
 
+def _has_board(img: Image, board: BoardSpec) -> bool:
+    """Is the whole board in view (fast search first, the thorough one if that fails)?"""
+    gray = np.asarray(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), np.uint8)
+    return detect_corners(gray, board) is not None or detect_corners(gray, board, thorough=True) is not None
+
+
 def collect_pairs(
     source: ShotSource,
     n_poses: int,
@@ -73,9 +79,7 @@ def collect_pairs(
         shots = [source.capture() for _ in range(frames_per_pose)]
         left = average_images([s.left for s in shots])
         right = average_images([s.right for s in shots])
-        missing = [name for name, img in (("left", left), ("right", right))
-                   if detect_corners(np.asarray(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), np.uint8), board, thorough=True)
-                   is None]
+        missing = [name for name, img in (("left", left), ("right", right)) if not _has_board(img, board)]
         if missing:
             out.write(f"  board not found in the {' and '.join(missing)} view; try again\n")
             continue
