@@ -119,9 +119,11 @@ def apply_sensor(
 
     ``noise="off"``: returned unchanged. Otherwise: lens distortion (``dmap``), Gaussian blur
     (``blur_px`` sigma), exposure scaling (white = ``exposure`` x full well), shot noise (variance =
-    signal in electrons) plus read noise (``read_noise_e``), one normal draw per pixel shared by the
-    three channels (luminance noise), smoothed by a Gaussian of ``noise_corr_px`` (demosaicing) and
-    renormalised to keep its variance, then quantised to 8 bits (rounded, saturated).
+    signal in electrons, from the pixel's luminance) plus read noise (``read_noise_e``), one normal
+    draw per pixel shared by the three channels (luminance noise), smoothed by a Gaussian of
+    ``noise_corr_px`` (demosaicing) and renormalised to keep its variance, then quantised to 8 bits
+    (signal and noise each rounded, the sum saturated at 0 and 255). Integer arithmetic after the
+    draw: ~2x faster than float images.
 
     The normal draws come from OpenCV's generator (4x faster than numpy's at 1280x720), seeded
     for each frame from ``rng``, so a seeded ``rng`` gives the same frames.
@@ -134,8 +136,8 @@ def apply_sensor(
     if camera.blur_px > 0:  # blurred in 8 bits (4x faster; rounding is << the noise)
         img = cv2.GaussianBlur(img, (0, 0), camera.blur_px)
     level_lut, sigma_lut = _sensor_luts(camera)
-    level: Any = cv2.LUT(img, level_lut)  # grey levels of the exposed signal (white = 255 x exposure)
-    sigma: Any = cv2.LUT(img, sigma_lut)  # shot + read noise (grey levels) at that signal
+    # noise sigma from the pixel's luminance: one draw shared by the channels (luminance noise)
+    sigma: Any = cv2.LUT(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), sigma_lut)
     h, w = img.shape[:2]
     z: Any = np.empty((h, w), np.float32)
     cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
@@ -143,18 +145,19 @@ def apply_sensor(
     if camera.noise_corr_px > 0:
         z = cv2.GaussianBlur(z, (0, 0), camera.noise_corr_px)
         z *= np.float32(_corr_gain(camera.noise_corr_px))
-    level = cv2.add(level, cv2.multiply(sigma, cv2.merge([z, z, z])))
-    _, level = cv2.threshold(level, 0.0, 0.0, cv2.THRESH_TOZERO)  # negatives -> 0
-    return np.asarray(cv2.convertScaleAbs(level), dtype=np.uint8)  # rounded, saturated at 255
+    noise = np.rint(cv2.multiply(sigma, z)).astype(np.int16)  # grey levels
+    level = cv2.LUT(img, level_lut)  # exposed signal, grey levels (white = 255 x exposure), rounded
+    out = cv2.add(level.astype(np.int16), cv2.merge([noise, noise, noise]))
+    return np.asarray(np.clip(out, 0, 255), dtype=np.uint8)  # saturated at 0 and 255
 
 
-def _sensor_luts(camera: CameraSpec) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """Per input grey level (256,): the exposed signal (grey levels) and its noise sigma (grey
-    levels): sqrt(signal_e + read_e^2) / (electrons per level), full well = 255 levels."""
+def _sensor_luts(camera: CameraSpec) -> tuple[NDArray[np.uint8], NDArray[np.float32]]:
+    """Per input grey level (256,): the exposed signal (grey levels, rounded) and its noise sigma
+    (grey levels): sqrt(signal_e + read_e^2) / (electrons per level), full well = 255 levels."""
     e_per_level = camera.full_well_e / 255.0
     level = np.arange(256, dtype=np.float64) * camera.exposure
     sigma = np.sqrt(level * e_per_level + camera.read_noise_e**2) / e_per_level
-    return level.astype(np.float32), sigma.astype(np.float32)
+    return np.clip(np.rint(level), 0, 255).astype(np.uint8), sigma.astype(np.float32)
 
 
 def _corr_gain(sigma_px: float) -> float:
