@@ -62,6 +62,8 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps({**out.summary, "rrd": str(out.rrd)}, indent=1))
     else:
         print(format_table(out.summary["controllers"]))
+        if "model" in out.summary:
+            print(f"model-driven inverse: {out.summary['model']['message']}")
         print(f"recording: {out.rrd}")
     return 0
 

@@ -176,6 +176,8 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
                                 "inverse_slsqp_iterations": inverse.iterations,
                                 "predicted_max_abs_error": inverse.max_abs_error,
                                 "reachable": inverse.reachable, "message": inverse.message}
+            plant_backend.reset()
+            plant_backend.capture()  # warm-up (the twin builds its renderer here), so no controller pays it
             sink = _Sinks(log, Progress(progress))
             for name in scn.controllers:
                 plant_backend.reset()
