@@ -73,9 +73,9 @@ def add_scene(
         type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL, castshadow=False,
         diffuse=[0.5, 0.5, 0.5], specular=[0.0, 0.0, 0.0], ambient=[0.1, 0.1, 0.1],
     )
-    half = 4.0 * camera.distance_mm
+    half = 4.0 * camera.distance_mm  # one quad (grid spacing = half): 1 mm cells cost 10 ms a render
     spec.worldbody.add_geom(
-        name="scene_backdrop", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[half, half, 1.0],
+        name="scene_backdrop", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[half, half, half],
         pos=[0.0, 0.0, BACKDROP_Z_MM], material="scene_backdrop", **_VISUAL_ONLY,
     )
     _, pad = marker_diameters_mm(sample)
