@@ -30,6 +30,7 @@ class RodPoser:
         self._qadr: list[NDArray[np.int64]] = []
         self._sel: list[NDArray[np.int64]] = []
         self._rods = layout.rods
+        self._gather: list[tuple[NDArray[np.int64], NDArray[np.float64]]] | None = None
         for rod in layout.rods:
             adr, sel = [], []
             for j in range(len(rod.points)):
@@ -44,18 +45,27 @@ class RodPoser:
 
     def rod_displacements(self, q: NDArray[np.float64], beam_current_ma: NDArray[np.float64]) -> list[
             NDArray[np.float64]]:
+        """Per rod, (n+1, 3) vertex translations interpolated from the half-segments' fine points."""
         halves = half_displacements(self.red, q, beam_current_ma)
+        if self._gather is None:
+            self._gather = self._gather_tables([len(h) for h in halves])
+        allp = np.vstack(halves)
+        return [(1 - w) * allp[i] + w * allp[i + 1] for i, w in self._gather]
+
+    def _gather_tables(self, sizes: list[int]) -> list[tuple[NDArray[np.int64], NDArray[np.float64]]]:
+        """Per rod, the row of each vertex's lower neighbour in the stacked half points, and its weight."""
+        offs = np.concatenate([[0], np.cumsum(sizes)[:-1]])
         out = []
         for rod in self._rods:
-            disp = np.zeros((len(rod.points), 3))
-            for j, (bi, f) in enumerate(zip(rod.beam, rod.frac, strict=True)):
+            rows, weights = [], []
+            for bi, f in zip(rod.beam, rod.frac, strict=True):
                 which, loc = (0, 2 * f) if f <= 0.5 else (1, 2 * f - 1)
-                h = halves[2 * bi + which]
-                x = loc * (len(h) - 1)
-                i0 = min(int(np.floor(x)), len(h) - 2)
-                w = x - i0
-                disp[j] = (1 - w) * h[i0] + w * h[i0 + 1]
-            out.append(disp)
+                h = 2 * int(bi) + which
+                x = loc * (sizes[h] - 1)
+                i0 = min(int(np.floor(x)), sizes[h] - 2)
+                rows.append(offs[h] + i0)
+                weights.append(x - i0)
+            out.append((np.array(rows, dtype=np.int64), np.array(weights)[:, None]))
         return out
 
     def write(self, data: mujoco.MjData, q: NDArray[np.float64], beam_current_ma: NDArray[np.float64]) -> None:
