@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from control.backend import Frame, Limits, check_limits
+from control.errors import ConfigError
 from twin.actuation.field import FieldSpec
 from twin.actuation.network import build_network
 from twin.cameras import CameraSpec, default_camera
@@ -27,6 +28,7 @@ from twin.models.scene import add_scene
 from twin.perturb import Perturbation
 from twin.pose import RodPoser
 from twin.samples import Sample
+from twin.statics.chord import ChordLaw
 from twin.statics.solver import build_reduced, solve_static
 
 
@@ -34,13 +36,24 @@ from twin.statics.solver import build_reduced, solve_static
 class SimSpec:
     """Simulation settings. ``ds_mm``: fine centre-line edge of the condensed rods; ``render_ds_mm``:
     edge of the MuJoCo rods that are rendered; ``tol_mm``: steady-state criterion (largest Newton
-    update of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off."""
+    update of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off;
+    ``chord_eps`` / ``chord_post_ratio``: the chord-stretch law (:mod:`twin.statics.chord`; the
+    default ``inf`` is the exact chord stretch; ``0.0027`` / ``0.001`` is the softening law fitted to
+    the fine reference, see the README)."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3
     tol_mm: float = 1e-7
     node_joint: str = "pin"
     gravity: bool = True
+    chord_eps: float = float("inf")
+    chord_post_ratio: float = 1.0
+
+    def chord_law(self) -> ChordLaw:
+        try:
+            return ChordLaw(self.chord_eps, self.chord_post_ratio)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
 
 @dataclass
@@ -67,6 +80,7 @@ class TwinBackend:
         self.reduced = build_reduced(
             self.sample, self.field_spec, cut=p.cut, point_masses=p.point_masses,
             node_joint=self.sim.node_joint, ds_mm=self.sim.ds_mm, gravity=self.sim.gravity,
+            chord_law=self.sim.chord_law(),
         )
         zero = np.zeros(len(self.sample.beams))
         self._q_ref = solve_static(self.reduced, zero, tol_mm=self.sim.tol_mm).q

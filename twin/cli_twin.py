@@ -132,7 +132,8 @@ def _response(args: argparse.Namespace) -> int:
         check_limits(v, Limits(), net.current_matrix, cfg.sample.n_ports)
     p = cfg.perturbation
     red = build_reduced(cfg.sample, cfg.field, cut=p.cut, point_masses=p.point_masses,
-                        node_joint=cfg.sim.node_joint, ds_mm=cfg.sim.ds_mm, gravity=cfg.sim.gravity)
+                        node_joint=cfg.sim.node_joint, ds_mm=cfg.sim.ds_mm, gravity=cfg.sim.gravity,
+                        chord_law=cfg.sim.chord_law())
     t0 = time.perf_counter()
     r = step_response(red, net.current_matrix @ before, net.current_matrix @ volts, args.duration_ms,
                       args.dt_ms, damping)

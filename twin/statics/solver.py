@@ -16,6 +16,7 @@ rotation (``rigid``).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -120,7 +121,7 @@ def _assemble_matrix(dof: NDArray[np.int64], blocks: NDArray[np.float64], n: int
 
 
 def _element_terms(
-    red: Reduced, q: NDArray[np.float64], f_e: NDArray[np.float64], want_hessian: bool
+    red: Reduced, q: NDArray[np.float64], f_e: NDArray[np.float64], want_hessian: bool, exact: bool = False
 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64] | None]:
     """Energy (H,), gradient (H, 12) and optionally Hessian (H, 12, 12) of every element."""
     du = q[:, 6:9] - q[:, 0:3]
@@ -157,9 +158,10 @@ def _element_terms(
     # only the convergence rate, never the equilibrium, since the gradient is exact)
     # the softening law's curvature term (axial * phi'' * b b^T, b = ds/dq) likewise only where it
     # is positive
-    tension = np.maximum(axial * d1, 0.0)
+    tension = axial * d1 if exact else np.maximum(axial * d1, 0.0)
     g = (np.eye(3)[None] - nvec[:, :, None] * nvec[:, None, :]) / lc[:, None, None] * tension[:, None, None]
-    g = g + np.maximum(axial * d2, 0.0)[:, None, None] * nvec[:, :, None] * nvec[:, None, :]
+    curv = axial * d2 if exact else np.maximum(axial * d2, 0.0)
+    g = g + curv[:, None, None] * nvec[:, :, None] * nvec[:, None, :]
     hess[:, 0:3, 0:3] += g
     hess[:, 6:9, 6:9] += g
     hess[:, 0:3, 6:9] -= g
@@ -203,9 +205,10 @@ class Assembler:
         e, _, _ = _element_terms(self.red, self.gather(qg), self.f_e, False)
         return float(e.sum())
 
-    def terms(self, qg: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], sp.csc_matrix]:
-        """Energy, gradient (n_dof,) and tangent (n_dof, n_dof) at ``qg``."""
-        energy_e, grad_e, hess_e = _element_terms(self.red, self.gather(qg), self.f_e, True)
+    def terms(self, qg: NDArray[np.float64], exact: bool = False) -> tuple[float, NDArray[np.float64], sp.csc_matrix]:
+        """Energy, gradient (n_dof,) and tangent (n_dof, n_dof) at ``qg``; the tangent is the exact
+        Hessian with ``exact``, else a positive semi-definite part of it (see ``_element_terms``)."""
+        energy_e, grad_e, hess_e = _element_terms(self.red, self.gather(qg), self.f_e, True, exact)
         assert hess_e is not None
         n = self.red.n_dof
         grad = np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=n).astype(np.float64)
@@ -244,6 +247,15 @@ def solve_static(
             # indefinite/singular tangent (buckling): fall back to a damped step
             hmat = hmat + sp.identity(red.n_dof, format="csc") * float(np.abs(hmat.diagonal()).max()) * 1e-6
             dq = -spla.spsolve(hmat, grad)
+        if not red.chord_law.exact and float(np.abs(dq).max()) < 1e-3:
+            # a softening chord law makes the dropped terms matter: close to the solution, take the
+            # exact Newton step when it is a descent direction (quadratic convergence at a minimum)
+            _, _, h_exact = asm.terms(q, exact=True)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                dq_x = -spla.spsolve(h_exact, grad)
+            if np.all(np.isfinite(dq_x)) and float(grad @ dq_x) < 0:
+                dq = dq_x
         alpha = 1.0
         slope = float(grad @ dq)
         big = float(np.abs(dq).max()) > 1e-4  # line search only far from the solution
