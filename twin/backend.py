@@ -29,7 +29,7 @@ from twin.perturb import Perturbation
 from twin.pose import RodPoser
 from twin.samples import Sample
 from twin.statics.chord import ChordLaw
-from twin.statics.solver import build_reduced, solve_static
+from twin.statics.solver import TangentCache, build_reduced, solve_static
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,8 @@ class TwinBackend:
             chord_law=self.sim.chord_law(),
         )
         zero = np.zeros(len(self.sample.beams))
-        self._q_ref = solve_static(self.reduced, zero, tol_mm=self.sim.tol_mm).q
+        self._tangent = TangentCache()
+        self._q_ref = solve_static(self.reduced, zero, tol_mm=self.sim.tol_mm, cache=self._tangent).q
         self._q = self._q_ref.copy()
         self._volts = np.zeros(self.sample.n_ports)
         self._current = zero
@@ -109,7 +110,8 @@ class TwinBackend:
         """Steady state under ``volts`` (no limit check: use :meth:`apply` for commands)."""
         t0 = time.perf_counter()
         current = self.network.current_matrix @ np.asarray(volts, dtype=float)
-        res = solve_static(self.reduced, current, None if from_flat else self._q, tol_mm=self.sim.tol_mm)
+        res = solve_static(self.reduced, current, None if from_flat else self._q, tol_mm=self.sim.tol_mm,
+                           cache=self._tangent)
         self._q, self._volts, self._current = res.q, np.asarray(volts, dtype=float), current
         self.last = SettleStats(res.iterations, time.perf_counter() - t0)
         return self.last

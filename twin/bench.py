@@ -12,7 +12,7 @@ import numpy as np
 from twin.actuation.field import FieldSpec
 from twin.actuation.network import build_network
 from twin.samples import get_sample
-from twin.statics.solver import build_reduced, solve_static
+from twin.statics.solver import TangentCache, build_reduced, solve_static
 
 
 def _times(name: str, repeats: int, rng: np.random.Generator) -> tuple[float, float]:
@@ -21,15 +21,16 @@ def _times(name: str, repeats: int, rng: np.random.Generator) -> tuple[float, fl
     net = build_network(sample)
     flat, warm = [], []
     for _ in range(repeats):
+        cache = TangentCache()  # as a twin backend keeps it between settles
         v = rng.uniform(0.0, 4.0, sample.n_ports)
         i = net.current_matrix @ v
         i *= min(1.0, 27.5 / float(np.abs(i).max()))
         t0 = time.perf_counter()
-        res = solve_static(red, i)
+        res = solve_static(red, i, cache=cache)
         flat.append(time.perf_counter() - t0)
         dv = rng.uniform(-0.1, 0.1, sample.n_ports)  # a small voltage change
         t0 = time.perf_counter()
-        solve_static(red, i + net.current_matrix @ dv, res.q)
+        solve_static(red, i + net.current_matrix @ dv, res.q, cache=cache)
         warm.append(time.perf_counter() - t0)
     return statistics.median(flat), statistics.median(warm)
 

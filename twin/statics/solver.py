@@ -216,6 +216,29 @@ class Assembler:
         return float(energy_e.sum()), grad, hmat
 
 
+class TangentCache:
+    """The last factorised tangent of one model, reused by its next solve (see :func:`solve_static`)."""
+
+    def __init__(self) -> None:
+        self.lu: spla.SuperLU | None = None
+
+
+def _newton_direction(hmat: sp.csc_matrix, grad: NDArray[np.float64], cache: TangentCache | None) -> NDArray[
+        np.float64]:
+    if cache is not None and cache.lu is not None:
+        pre = spla.LinearOperator(hmat.shape, matvec=cache.lu.solve, dtype=np.float64)
+        x, info = spla.cg(hmat, -grad, M=pre, rtol=1e-12, atol=0.0, maxiter=15)
+        if info == 0 and np.all(np.isfinite(x)):
+            return np.asarray(x, dtype=np.float64)
+    try:
+        lu = spla.splu(hmat.tocsc())
+    except RuntimeError:  # exactly singular: the caller falls back to a shifted tangent
+        return np.full(len(grad), np.nan)
+    if cache is not None:
+        cache.lu = lu
+    return np.asarray(lu.solve(-grad), dtype=np.float64)
+
+
 def solve_static(
     red: Reduced,
     beam_current_ma: NDArray[np.float64],
@@ -223,12 +246,16 @@ def solve_static(
     *,
     tol_mm: float = 1e-7,
     max_iter: int = 200,
+    cache: TangentCache | None = None,
 ) -> StaticResult:
     """Equilibrium under the given beam currents (mA, ``sample.beams`` order).
 
     Stops when the largest Newton update of any translation is below ``tol_mm`` (default 0.1 nm:
     the answer is then converged to well below the cameras' resolution, and the same from any
-    start).
+    start), or below 10 ``tol_mm`` when three more updates no longer shrink it (the round-off
+    floor of a large deflection). ``cache`` keeps the last factorised tangent between calls: the
+    next solve's Newton steps are then conjugate gradients preconditioned by it (a few triangular
+    solves instead of a factorisation), with a fresh factorisation whenever that does not converge.
     """
     f_e = element_loads(red, np.asarray(beam_current_ma, dtype=float))
     q = np.zeros(red.n_dof) if q0 is None else np.array(q0, dtype=float)
@@ -236,11 +263,12 @@ def solve_static(
     total = asm.energy
     step = np.inf
     res = np.inf
+    steps: list[float] = []
     for it in range(1, max_iter + 1):
         e0, grad, hmat = asm.terms(q)
         res = float(np.abs(grad).max())
         try:
-            dq = -spla.spsolve(hmat, grad)
+            dq = _newton_direction(hmat, grad, cache)
         except RuntimeError as exc:  # singular tangent
             raise DeviceError(f"static solve: singular tangent ({exc})") from None
         if not np.all(np.isfinite(dq)):
@@ -265,7 +293,8 @@ def solve_static(
             alpha *= 0.5
         q = q + alpha * dq
         step = float(np.abs(dq[red.node_dof.ravel()]).max()) if red.node_dof.size else 0.0
-        if step < tol_mm:
+        steps.append(step)
+        if step < tol_mm or (len(steps) > 4 and max(steps[-4:]) < 10 * tol_mm and steps[-1] >= min(steps[-4:-1])):
             return StaticResult(q, it, step, res)
     raise DeviceError(
         f"static solve did not converge in {max_iter} Newton iterations (last step {step:.3g} mm)"
