@@ -131,7 +131,7 @@ def calibration_for(scn: Scenario, backend: str, out_dir: Path) -> Path:
         cal = ideal_calibration(_camera(scn, get_sample(scn.sample)))
     else:
         raise ConfigError(f"{scn.path}: key 'measurement.calibration' is empty; allowed: a calibration "
-                          "file (metatwin vision calibrate) for --backend rig")
+                          "file (metatwin calibrate --backend rig) for --backend rig")
     save_calibration(dest, cal)
     return dest
 
