@@ -185,12 +185,47 @@ def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5,
             "cases": cases}
 
 
+#: voltage vectors of the 2x2 mesh reference (port order W0 W1 E0 E1 S0 S1 N0 N1)
+MESH_VOLTS_2X2: tuple[tuple[float, ...], ...] = (
+    (1.5, 0, 0, 0, 1.5, 0, 0, 0),
+    (3.0, 0, 0, 0, 3.0, 0, 0, 0),
+    (2.0, 0, 0, 2.0, 0, 0, 0, 0),
+)
+
+
+def mesh_cases(sample_name: str = "2x2-nonlinear", volts: tuple[tuple[float, ...], ...] = MESH_VOLTS_2X2,
+               ds_mm: float = 0.1) -> dict[str, object]:
+    """Fine reference of a whole mesh (gravity on) under several port-voltage vectors: node
+    displacements relative to the 0 V state."""
+    from twin.actuation.network import build_network
+
+    sample = get_sample(sample_name)
+    net = build_network(sample)
+    settings = FineSettings(ds_mm=ds_mm, max_steps=150_000)
+    fine = FineModel(sample, FieldSpec(), settings)
+    base = fine.settle(np.zeros(len(sample.beams)))
+    cases = []
+    for v in volts:
+        r = fine.settle(net.current_matrix @ np.asarray(v, dtype=float))
+        dz = r.node_z_mm - base.node_z_mm
+        cases.append({"volts": list(v), "node_dz_mm": dz.tolist(), "steps": r.steps,
+                      "wall_s": round(r.wall_s, 1), "converged": r.converged})
+        print(f"{sample_name} {v}: {np.round(dz, 4)} ({r.steps} steps, {r.wall_s:.0f} s)", flush=True)
+    return {"sample": sample_name, "settings": settings.__dict__, "base_z_mm": base.node_z_mm.tolist(),
+            "cases": cases}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.reference", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
+    p.add_argument("--what", choices=("beam", "mesh", "all"), default="all")
     args = p.parse_args(argv)
-    data = {"single_beam": [single_beam_cases(ds) for ds in args.ds]}
+    data: dict[str, object] = {}
+    if args.what in ("beam", "all"):
+        data["single_beam"] = [single_beam_cases(ds) for ds in args.ds]
+    if args.what in ("mesh", "all"):
+        data["mesh"] = [mesh_cases(ds_mm=args.ds[0])]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(data, indent=1))
     print(f"wrote {args.out}")
