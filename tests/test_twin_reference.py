@@ -1,0 +1,79 @@
+"""The fast model against the fine MuJoCo reference (``twin/reference.py``).
+
+The reference results are data (``tests/data/fine_reference*.json``), made by
+``python -m twin.reference --out tests/data/fine_reference.json`` (single beams) and
+``python -m twin.reference --what mesh --ds 0.1 --out tests/data/fine_reference_2x2.json``; the
+slow tests re-run parts of that script and check the data and the reference's own consistency.
+
+What holds, and what does not (README, "Where they disagree"): in the small-signal range the fast
+model matches the finest reference within a few %; at large deflection (≥ 5 mA on one beam) it is
+much too stiff. The 5% criterion of the twin issue is kept below as a strict xfail, so that the day
+the fast model meets it the suite says so.
+"""
+
+import itertools
+import json
+from pathlib import Path
+
+import pytest
+
+from twin.actuation.field import FieldSpec
+from twin.reference import FineModel, FineSettings, beam_currents_for
+from twin.samples import get_sample
+from twin.statics.solver import build_reduced, solve_static
+
+DATA = Path(__file__).parent / "data"
+
+
+def _beam_data() -> dict[float, dict[float, float]]:
+    data = json.loads((DATA / "fine_reference.json").read_text())
+    return {entry["settings"]["ds_mm"]: {c["current_ma"]: c["node_dz_mm"] for c in entry["cases"]}
+            for entry in data["single_beam"]}
+
+
+def _fast_beam(currents):
+    s = get_sample("1x8-beams")
+    red = build_reduced(s, FieldSpec(), gravity=False)
+    k = s.node_names.index("n3_0")
+    return {i: float(solve_static(red, beam_currents_for(s, "row3", i)).q[red.node_dof[k, 2]]) for i in currents}
+
+
+def test_reference_data_is_converged_and_refines_monotonically():
+    data = json.loads((DATA / "fine_reference.json").read_text())
+    for entry in data["single_beam"]:
+        assert all(c["converged"] for c in entry["cases"])
+        z = [c["node_dz_mm"] for c in entry["cases"]]
+        assert all(b > a > 0 for a, b in itertools.pairwise(z))  # more current, more lift
+
+
+def test_fast_model_matches_the_fine_reference_in_the_small_signal_range():
+    ref = _beam_data()
+    finest = ref[min(ref)]
+    fast = _fast_beam([0.05])
+    assert fast[0.05] == pytest.approx(finest[0.05], rel=0.05)
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: the fast model is too stiff at large deflection (README)")
+def test_fast_model_within_5_percent_of_the_fine_reference_on_one_beam_up_to_27_5_mA():
+    ref = _beam_data()
+    finest = ref[min(ref)]
+    fast = _fast_beam(sorted(finest))
+    for i, z in finest.items():
+        assert fast[i] == pytest.approx(z, rel=0.05), f"{i} mA"
+
+
+@pytest.mark.slow
+def test_fine_reference_reproduces_its_data_and_does_not_depend_on_the_timestep():
+    s = get_sample("1x8-beams")
+    ref = _beam_data()[0.1]
+    out = []
+    for dt in (0.1, 0.05):
+        fine = FineModel(s, FieldSpec(), FineSettings(ds_mm=0.1, timestep_ms=dt, gravity=False, max_steps=150_000),
+                         only_chains=("row3",))
+        k = fine.nodes.index(s.node_names.index("n3_0"))
+        fine.settle(beam_currents_for(s, "row3", 0.05))
+        r = fine.settle(beam_currents_for(s, "row3", 0.5))
+        assert r.converged
+        out.append(float(r.node_z_mm[k]))
+    assert out[0] == pytest.approx(ref[0.5], rel=0.005)
+    assert out[1] == pytest.approx(out[0], rel=0.01)
