@@ -15,9 +15,11 @@ import itertools
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from twin.actuation.field import FieldSpec
+from twin.actuation.network import build_network
 from twin.reference import FineModel, FineSettings, beam_currents_for
 from twin.samples import get_sample
 from twin.statics.solver import build_reduced, solve_static
@@ -36,6 +38,15 @@ def _fast_beam(currents):
     red = build_reduced(s, FieldSpec(), gravity=False)
     k = s.node_names.index("n3_0")
     return {i: float(solve_static(red, beam_currents_for(s, "row3", i)).q[red.node_dof[k, 2]]) for i in currents}
+
+
+def test_mesh_reference_is_converged_and_its_gravity_sag_matches_the_fast_model():
+    data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
+    assert all(c["converged"] for c in data["cases"])
+    s = get_sample(data["sample"])
+    red = build_reduced(s, FieldSpec())
+    sag = solve_static(red, np.zeros(len(s.beams))).q[red.node_dof[:, 2]]
+    assert sag == pytest.approx(np.array(data["base_z_mm"]), rel=0.1)  # -0.269 vs -0.285 mm
 
 
 def test_reference_data_is_converged_and_refines_monotonically():
@@ -60,6 +71,20 @@ def test_fast_model_within_5_percent_of_the_fine_reference_on_one_beam_up_to_27_
     fast = _fast_beam(sorted(finest))
     for i, z in finest.items():
         assert fast[i] == pytest.approx(z, rel=0.05), f"{i} mA"
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: the fast model is too stiff at large deflection (README)")
+def test_fast_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
+    data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
+    s = get_sample(data["sample"])
+    red = build_reduced(s, FieldSpec())
+    net = build_network(s)
+    q0 = solve_static(red, np.zeros(len(s.beams))).q
+    for case in data["cases"]:
+        q = solve_static(red, net.current_matrix @ np.array(case["volts"])).q
+        fast = q[red.node_dof[:, 2]] - q0[red.node_dof[:, 2]]
+        fine = np.array(case["node_dz_mm"])
+        assert np.abs(fast - fine).max() <= 0.05 * np.abs(fine).max(), case["volts"]
 
 
 @pytest.mark.slow

@@ -194,14 +194,14 @@ MESH_VOLTS_2X2: tuple[tuple[float, ...], ...] = (
 
 
 def mesh_cases(sample_name: str = "2x2-nonlinear", volts: tuple[tuple[float, ...], ...] = MESH_VOLTS_2X2,
-               ds_mm: float = 0.1) -> dict[str, object]:
+               ds_mm: float = 0.1, timestep_ms: float = 0.1, mass_scale: float = 100.0) -> dict[str, object]:
     """Fine reference of a whole mesh (gravity on) under several port-voltage vectors: node
     displacements relative to the 0 V state."""
     from twin.actuation.network import build_network
 
     sample = get_sample(sample_name)
     net = build_network(sample)
-    settings = FineSettings(ds_mm=ds_mm, max_steps=150_000)
+    settings = FineSettings(ds_mm=ds_mm, timestep_ms=timestep_ms, mass_scale=mass_scale, max_steps=150_000)
     fine = FineModel(sample, FieldSpec(), settings)
     base = fine.settle(np.zeros(len(sample.beams)))
     cases = []
@@ -220,12 +220,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
     p.add_argument("--what", choices=("beam", "mesh", "all"), default="all")
+    p.add_argument("--dt", type=float, default=0.1, help="mesh cases: time step (ms)")
+    p.add_argument("--mass-scale", type=float, default=100.0, help="mesh cases: rod mass factor")
     args = p.parse_args(argv)
     data: dict[str, object] = {}
     if args.what in ("beam", "all"):
         data["single_beam"] = [single_beam_cases(ds) for ds in args.ds]
     if args.what in ("mesh", "all"):
-        data["mesh"] = [mesh_cases(ds_mm=args.ds[0])]
+        data["mesh"] = [mesh_cases(ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(data, indent=1))
     print(f"wrote {args.out}")
