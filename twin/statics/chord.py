@@ -15,8 +15,10 @@ chosen so that the axial energy ``k_a phi(s)^2 / 2`` equals ``k_a psi(s)`` with
 i.e. the chord tension ``k_a (1 - r) s_c tanh(s / s_c) + k_a r s``: linear (the condensed chord
 stiffness) for ``|s| << s_c``, then a plateau with the residual stiffness ratio ``r``. ``eps_c``
 (a strain of the chord) and ``r`` are calibrated against the fine reference under the actual
-Lorentz loads (``python -m twin.calibrate_chord``); the values and the fit residuals are in the
-README. ``eps_c = inf`` gives back the exact chord stretch.
+Lorentz loads: a grid search of (eps_c, r) against ``tests/data/fine_reference.json`` (one 1x8
+beam) gave eps_c = 0.0027, r = 0.001; the residuals, and why the law is off by default (non-unique
+equilibria at high current; it does not carry over to the 2x2 mesh), are in the README. The
+default ``eps_c = inf`` gives back the exact chord stretch.
 """
 
 from __future__ import annotations
