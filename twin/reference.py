@@ -15,7 +15,8 @@ reported is the extrapolated limit, with the gap alongside. A run that hits ``ma
 reported as not converged, never silently accepted.
 
 ``python -m twin.reference --out tests/data/fine_reference.json`` regenerates the reference data
-that the fast model is tested against (a few minutes on 2 cores).
+that the fast model is tested against (the single beams take ~30 min, the 2x2 mesh
+(``--what mesh``) ~1 h on 2 cores).
 """
 
 from __future__ import annotations
