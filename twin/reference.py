@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.reference", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
-    p.add_argument("--what", choices=("beam", "mesh", "all"), default="all")
+    p.add_argument("--what", choices=("beam", "mesh", "all"), default="beam")
     p.add_argument("--dt", type=float, default=0.1, help="mesh cases: time step (ms)")
     p.add_argument("--mass-scale", type=float, default=100.0, help="mesh cases: rod mass factor")
     args = p.parse_args(argv)
