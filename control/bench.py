@@ -15,7 +15,6 @@ nodes. It has the shape and sparsity of a real C, which is what an inverse-time 
 
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 import time
@@ -27,6 +26,7 @@ import numpy as np
 from control.backend import Limits
 from control.coupling import LinearModel
 from control.feasible import feasible_set
+from control.figures import emit_figures
 from control.inverse import solve_inverse
 from control.targets import shape_target
 from twin.actuation.network import build_network
@@ -114,14 +114,12 @@ def main(json_out: bool = False, loops: bool = False, scenarios: str = "scenario
         t0 = time.perf_counter()
         figures["loops"] = bench_loops(Path(scenarios), sys.stderr)
         figures["loops_wall_s"] = time.perf_counter() - t0
-    if json_out:
-        print(json.dumps(figures, indent=1))
-    else:
-        for key, value in figures.items():
-            if key == "loops":
-                for row in value:
-                    print(f"{row['scenario']:<18} {row['controller']:<11} {row['evaluations']:>5} evaluations "
-                          f"{row['wall_s']:>8.2f} s  max |e| {100 * row['max_abs_error']:.2f}% L")
-            else:
-                print(f"{key:<32} {value:.6g}")
+    if json_out or "loops" not in figures:
+        emit_figures(figures, json_out)
+        return 0
+    rows = figures.pop("loops")
+    emit_figures(figures, False)
+    for row in rows:
+        print(f"{row['scenario']:<18} {row['controller']:<11} {row['evaluations']:>5} evaluations "
+              f"{row['wall_s']:>8.2f} s  max |e| {100 * row['max_abs_error']:.2f}% L")
     return 0

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 import time
 
 import numpy as np
 
+from control.figures import emit_figures
 from twin.actuation.field import FieldSpec
 from twin.actuation.network import build_network
 from twin.samples import get_sample
@@ -47,12 +47,7 @@ def main(json_out: bool = False, repeats: int = 15) -> int:
         "ratio_8x8_over_4x4": w8 / w4,
         "ratio_8x8_over_4x4_flat": f8 / f4,
     }
-    if json_out:
-        json.dump(out, sys.stdout, indent=1)
-        sys.stdout.write("\n")
-    else:
-        for k, v in out.items():
-            print(f"{k:28s} {v:.4g}")
+    emit_figures(out, json_out)
     return 0
 
 

@@ -9,7 +9,6 @@ capture and detection, and the measured height error against the twin's ground t
 
 from __future__ import annotations
 
-import json
 import statistics
 import sys
 import time
@@ -18,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from control.figures import emit_figures
 from control.vision.measure import make_reference, measure
 from twin.cameras import default_camera
 from twin.samples import get_sample
@@ -70,12 +70,7 @@ def main(json_out: bool = False, repeats: int = 15) -> int:
         figures[f"detect_{tag}_s"] = t["detect_s"]
         figures[f"dz_rms_error_{tag}_mm"] = t["dz_rms_error_mm"]
     figures["repeats"] = repeats
-    if json_out:
-        json.dump(figures, sys.stdout, indent=1)
-        sys.stdout.write("\n")
-    else:
-        for key, value in figures.items():
-            print(f"{key:<32} {value:.4g}")
+    emit_figures(figures, json_out)
     return 0
 
 
