@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from control.backend import Limits, check_limits
+from control.backend import check_limits
 from control.errors import ConfigError
 
 
@@ -119,24 +119,20 @@ def _settle(args: argparse.Namespace) -> int:
 
 
 def _response(args: argparse.Namespace) -> int:
-    from twin.actuation.network import build_network
+    from twin.backend import open_twin
     from twin.dynamics import Damping, step_response
-    from twin.statics.solver import build_reduced
 
     cfg = _config(args)
     volts = parse_volts(args.volts, cfg.sample.n_ports)
     before = parse_volts(args.from_volts, cfg.sample.n_ports)
     damping = Damping() if args.zeta is None else Damping(zeta=args.zeta)
-    net = build_network(cfg.sample, cut=cfg.perturbation.cut)
+    twin = open_twin(cfg.sample, field=cfg.field, perturbation=cfg.perturbation, camera=cfg.camera,
+                     sim=cfg.sim)  # the twin's own network and condensed model (nothing rendered)
+    a = twin.network.current_matrix
     for v in (before, volts):
-        check_limits(v, Limits(), net.current_matrix, cfg.sample.n_ports)
-    p = cfg.perturbation
-    red = build_reduced(cfg.sample, cfg.field, cut=p.cut, point_masses=p.point_masses,
-                        node_joint=cfg.sim.node_joint, ds_mm=cfg.sim.ds_mm, gravity=cfg.sim.gravity,
-                        chord_law=cfg.sim.chord_law())
+        check_limits(v, twin.limits, a, cfg.sample.n_ports)
     t0 = time.perf_counter()
-    r = step_response(red, net.current_matrix @ before, net.current_matrix @ volts, args.duration_ms,
-                      args.dt_ms, damping)
+    r = step_response(twin.reduced, a @ before, a @ volts, args.duration_ms, args.dt_ms, damping)
     out = {
         "sample": cfg.sample.name, "nodes": list(cfg.sample.node_names), "zeta": damping.zeta,
         "f1_hz": r.f1_hz, "rise90_ms": r.rise90_ms, "settle5_ms": r.settle5_ms,

@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from twin.actuation.field import FieldSpec, field_at
 from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
-from twin.models.device import _node_vertices, device_xml
+from twin.models.device import device_xml, nodes_on_rods
 from twin.samples import Sample, get_sample
 from twin.statics.superelement import GRAVITY_MM_MS2
 
@@ -81,16 +81,9 @@ class FineModel:
         self.data = mujoco.MjData(self.model)
         m = self.model
         #: indices (into ``sample.node_names``) of the nodes this model carries, and their bodies
-        self.nodes: list[int] = []
-        bodies: list[int] = []
-        for k, name in enumerate(sample.node_names):
-            try:
-                row_b, _ = _node_vertices(sample, rods, name)
-            except RuntimeError:
-                continue
-            self.nodes.append(k)
-            bodies.append(mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, row_b))
-        self._node_body = np.array(bodies)
+        carried = nodes_on_rods(sample, rods)
+        self.nodes: list[int] = [k for k, _, _ in carried]
+        self._node_body = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for _, b, _ in carried])
         # per rod: vertex body ids (-1 = pinned: no force needed), vertex address, beam per edge
         self._rods = []
         for rod in rods:

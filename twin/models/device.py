@@ -132,10 +132,7 @@ def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), ti
         )
     parts.append("</worldbody>")
     eq = []
-    for name in sample.node_names:
-        if only_chains is not None and not _on_rods(sample, rods, name):
-            continue
-        row_b, col_b = _node_vertices(sample, rods, name)
+    for _, row_b, col_b in nodes_on_rods(sample, rods):
         if col_b is not None:
             eq.append(f'<connect body1="{row_b}" body2="{col_b}" anchor="0 0 0"/>')
     if eq:
@@ -144,12 +141,21 @@ def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), ti
     return "\n".join(parts), rods
 
 
-def _on_rods(sample: Sample, rods: list[RodPiece], node: str) -> bool:
-    xy = np.array(sample.point_mm(node))
-    return any(float(np.linalg.norm(r.points[:, :2] - xy, axis=1).min()) < 1e-6 for r in rods)
+def nodes_on_rods(sample: Sample, rods: list[RodPiece]) -> list[tuple[int, str, str | None]]:
+    """(index in ``sample.node_names``, row vertex body, column vertex body or None) of every node
+    that the given rods carry (all of them for a whole device, fewer with ``only_chains``)."""
+    out = []
+    for k, name in enumerate(sample.node_names):
+        try:
+            row_b, col_b = node_vertices(sample, rods, name)
+        except RuntimeError:
+            continue
+        out.append((k, row_b, col_b))
+    return out
 
 
-def _node_vertices(sample: Sample, rods: list[RodPiece], node: str) -> tuple[str, str | None]:
+def node_vertices(sample: Sample, rods: list[RodPiece], node: str) -> tuple[str, str | None]:
+    """The body names of the row vertex (and the column vertex, if any) that sit on ``node``."""
     xy = np.array(sample.point_mm(node))
     found: list[str] = []
     for rod in rods:
@@ -167,6 +173,6 @@ def build_device(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), 
     """An MjSpec of the device and its layout (node bodies, rods)."""
     xml, rods = device_xml(sample, ds_mm, cut, **kw)  # type: ignore[arg-type]
     spec = mujoco.MjSpec.from_string(xml)
-    rows, cols = zip(*(_node_vertices(sample, rods, n) for n in sample.node_names), strict=True)
+    rows, cols = zip(*(node_vertices(sample, rods, n) for n in sample.node_names), strict=True)
     layout = DeviceLayout(tuple(rods), tuple(rows), tuple(c or r for r, c in zip(rows, cols, strict=True)))
     return spec, layout
