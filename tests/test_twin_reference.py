@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from twin.actuation.field import FieldSpec
-from twin.actuation.network import build_network
+from twin.fidelity import fast_beam, fast_mesh
 from twin.reference import FineModel, FineSettings, beam_currents_for
 from twin.samples import get_sample
 from twin.statics.solver import build_reduced, solve_static
@@ -31,13 +31,6 @@ def _beam_data() -> dict[float, dict[float, float]]:
     data = json.loads((DATA / "fine_reference.json").read_text())
     return {entry["settings"]["ds_mm"]: {c["current_ma"]: c["node_dz_mm"] for c in entry["cases"]}
             for entry in data["single_beam"]}
-
-
-def _fast_beam(currents):
-    s = get_sample("1x8-beams")
-    red = build_reduced(s, FieldSpec(), gravity=False)
-    k = s.node_names.index("n3_0")
-    return {i: float(solve_static(red, beam_currents_for(s, "row3", i)).q[red.node_dof[k, 2]]) for i in currents}
 
 
 def test_mesh_reference_is_converged_and_its_gravity_sag_matches_the_fast_model():
@@ -60,7 +53,7 @@ def test_reference_data_is_converged_and_refines_monotonically():
 def test_fast_model_matches_the_fine_reference_in_the_small_signal_range():
     ref = _beam_data()
     finest = ref[min(ref)]
-    fast = _fast_beam([0.05])
+    fast = fast_beam([0.05])
     assert fast[0.05] == pytest.approx(finest[0.05], rel=0.05)
 
 
@@ -68,7 +61,7 @@ def test_fast_model_matches_the_fine_reference_in_the_small_signal_range():
 def test_fast_model_within_5_percent_of_the_fine_reference_on_one_beam_up_to_27_5_mA():
     ref = _beam_data()
     finest = ref[min(ref)]
-    fast = _fast_beam(sorted(finest))
+    fast = fast_beam(sorted(finest))
     for i, z in finest.items():
         assert fast[i] == pytest.approx(z, rel=0.05), f"{i} mA"
 
@@ -76,15 +69,10 @@ def test_fast_model_within_5_percent_of_the_fine_reference_on_one_beam_up_to_27_
 @pytest.mark.xfail(strict=True, reason="known gap: the fast model is too stiff at large deflection (README)")
 def test_fast_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
     data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
-    s = get_sample(data["sample"])
-    red = build_reduced(s, FieldSpec())
-    net = build_network(s)
-    q0 = solve_static(red, np.zeros(len(s.beams))).q
-    for case in data["cases"]:
-        q = solve_static(red, net.current_matrix @ np.array(case["volts"])).q
-        fast = q[red.node_dof[:, 2]] - q0[red.node_dof[:, 2]]
+    fast = fast_mesh(data["sample"], [c["volts"] for c in data["cases"]])
+    for case, f in zip(data["cases"], fast, strict=True):
         fine = np.array(case["node_dz_mm"])
-        assert np.abs(fast - fine).max() <= 0.05 * np.abs(fine).max(), case["volts"]
+        assert np.abs(f - fine).max() <= 0.05 * np.abs(fine).max(), case["volts"]
 
 
 @pytest.mark.slow

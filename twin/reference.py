@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from twin.actuation.field import FieldSpec, field_at
 from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
+from twin.fidelity import beam_currents_for
 from twin.models.device import device_xml, nodes_on_rods
 from twin.samples import Sample, get_sample
 from twin.statics.superelement import GRAVITY_MM_MS2
@@ -54,6 +55,7 @@ class FineSettings:
     max_steps: int = 60_000
     gravity: bool = True
     mass_scale: float = 100.0
+    follower: bool = True  # False: Lorentz forces from the rest shape (a dead load), for comparison
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,7 @@ class FineModel:
             adr = int(m.flex_vertadr[flex])
             edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
             self._rods.append((np.where(free, ids, -1), adr, len(rod.points), edge_beam))
+        self._rest = [rod.points.copy() for rod in rods]  # rest shape, for dead loads
         # gravity from the true mass (the model's mass is scaled up to stiffen the edge constraints)
         self._weight = np.zeros((m.nbody, 3))
         if settings.gravity:
@@ -108,7 +111,8 @@ class FineModel:
     def _apply_forces(self, beam_current_ma: NDArray[np.float64]) -> None:
         self.data.xfrc_applied[:, :3] = self._weight
         self.data.xfrc_applied[:, 3:] = 0.0
-        for (bodies, _, _, edge_beam), pts in zip(self._rods, self.vertex_positions(), strict=True):
+        shapes = self.vertex_positions() if self.settings.follower else self._rest
+        for (bodies, _, _, edge_beam), pts in zip(self._rods, shapes, strict=True):
             mid = 0.5 * (pts[1:] + pts[:-1])
             f = vertex_forces_mn(edge_forces_mn(pts, beam_current_ma[edge_beam], field_at(self.field_spec, mid)))
             ok = bodies >= 0
@@ -157,16 +161,12 @@ class FineModel:
         return FineResult(limit, hist[-1], steps, time.perf_counter() - t0, converged)
 
 
-def beam_currents_for(sample: Sample, chain: str, current_ma: float) -> NDArray[np.float64]:
-    """Currents (mA) with ``current_ma`` along every segment of one row/column chain, 0 elsewhere."""
-    return np.array([current_ma if b.name.split(".")[0] == chain else 0.0 for b in sample.beams])
-
-
-def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5)) -> dict[str, object]:
+def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5),
+                      follower: bool = True) -> dict[str, object]:
     """Fine reference of one beam of the ``1x8-beams`` preset (row 3, no gravity) under several
     currents, each settled from the previous one (a continuation in load)."""
     sample = get_sample("1x8-beams")
-    settings = FineSettings(ds_mm=ds_mm, gravity=False, max_steps=150_000)
+    settings = FineSettings(ds_mm=ds_mm, gravity=False, max_steps=150_000, follower=follower)
     fine = FineModel(sample, FieldSpec(), settings, only_chains=("row3",))
     k = fine.nodes.index(sample.node_names.index("n3_0"))
     cases = []
@@ -216,10 +216,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--what", choices=("beam", "mesh", "all"), default="beam")
     p.add_argument("--dt", type=float, default=0.1, help="mesh cases: time step (ms)")
     p.add_argument("--mass-scale", type=float, default=100.0, help="mesh cases: rod mass factor")
+    p.add_argument("--dead-load", action="store_true", help="beam cases: Lorentz forces from the rest shape")
     args = p.parse_args(argv)
     data: dict[str, object] = {}
     if args.what in ("beam", "all"):
-        data["single_beam"] = [single_beam_cases(ds) for ds in args.ds]
+        data["single_beam"] = [single_beam_cases(ds, follower=not args.dead_load) for ds in args.ds]
     if args.what in ("mesh", "all"):
         data["mesh"] = [mesh_cases(ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale)]
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -1,0 +1,140 @@
+"""``python -m twin.fidelity``: the fast model against the fine reference data, and its linearity.
+
+Prints the figures the README quotes in "Where they disagree" and "Linearity":
+
+- one ``1x8-beams`` beam (row 3, no gravity): the fast model's midpoint height at the reference
+  currents, from flat and warm (continuation in current), against ``tests/data/fine_reference.json``;
+- the ``2x2-nonlinear`` mesh (gravity on, and off): node heights against
+  ``tests/data/fine_reference_2x2.json``;
+- linearity: C by least squares on 60 random drives within the limits, max and RMS error of
+  u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2.
+
+``--chord-eps`` / ``--chord-post-ratio`` select the chord law (default: exact; the softening law
+of the README is ``--chord-eps 0.0027 --chord-post-ratio 0.001``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from control.errors import DeviceError
+from twin.actuation.field import FieldSpec
+from twin.actuation.network import build_network
+from twin.samples import Sample, get_sample
+from twin.statics.chord import ChordLaw
+from twin.statics.solver import TangentCache, build_reduced, solve_static
+
+DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
+
+
+def beam_currents_for(sample: Sample, chain: str, current_ma: float) -> NDArray[np.float64]:
+    """Currents (mA) with ``current_ma`` along every segment of one row/column chain, 0 elsewhere."""
+    return np.array([current_ma if b.name.split(".")[0] == chain else 0.0 for b in sample.beams])
+
+
+def fast_beam(currents_ma: list[float], law: ChordLaw | None = None, warm: bool = False) -> dict[float, float]:
+    """Midpoint height (mm) of the ``1x8-beams`` row-3 beam, no gravity, per current (mA); with
+    ``warm`` each solve starts from the previous one, in the order given (a load path)."""
+    s = get_sample("1x8-beams")
+    red = build_reduced(s, FieldSpec(), gravity=False, chord_law=law)
+    k = s.node_names.index("n3_0")
+    out: dict[float, float] = {}
+    q = None
+    for i in currents_ma:
+        res = solve_static(red, beam_currents_for(s, "row3", i), q if warm else None)
+        q = res.q
+        out[i] = float(res.q[red.node_dof[k, 2]])
+    return out
+
+
+#: the warm load path: the reference currents with two more steps between them
+WARM_PATH_MA = [0.05, 0.5, 1.0, 5.0, 13.75, 27.5]
+
+
+def fast_mesh(sample_name: str, volts: list[list[float]], law: ChordLaw | None = None,
+              gravity: bool = True) -> list[NDArray[np.float64]]:
+    """Node heights (mm) relative to the 0 V state, per port-voltage vector."""
+    s = get_sample(sample_name)
+    red = build_reduced(s, FieldSpec(), gravity=gravity, chord_law=law)
+    a = build_network(s).current_matrix
+    q0 = solve_static(red, np.zeros(len(s.beams))).q
+    nodes = red.node_dof[:, 2]
+    return [solve_static(red, a @ np.asarray(v, dtype=float), q0).q[nodes] - q0[nodes] for v in volts]
+
+
+def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_test: int = 30,
+              seed: int = 0) -> dict[str, float]:
+    """Max and RMS error (fractions of L) of the least-squares u = C V on held-out random drives."""
+    s = get_sample(sample_name)
+    rng = np.random.default_rng(seed)
+    red = build_reduced(s, FieldSpec(), chord_law=law)
+    a = build_network(s).current_matrix
+    cache = TangentCache()
+    q0 = solve_static(red, np.zeros(len(s.beams)), cache=cache).q
+    nodes = red.node_dof[:, 2]
+    x: list[NDArray[np.float64]] = []
+    u: list[NDArray[np.float64]] = []
+    failed = 0
+    while len(x) < n_fit + n_test and failed < n_fit:
+        v = rng.uniform(0.0, 4.0, s.n_ports)
+        v *= min(1.0, 27.5 / float(np.abs(a @ v).max()))
+        try:
+            u.append(solve_static(red, a @ v, q0, cache=cache).q[nodes] - q0[nodes])
+        except DeviceError:  # only with a softening chord law: its Newton can stall
+            failed += 1
+            continue
+        x.append(v)
+    if len(x) < n_fit + n_test:
+        raise DeviceError(f"linearity: {failed} of the random drives did not settle")
+    xa, ua = np.array(x), np.array(u)
+    c, *_ = np.linalg.lstsq(xa[:n_fit], ua[:n_fit], rcond=None)
+    e = (xa[n_fit:] @ c - ua[n_fit:]) / s.sample.length_mm
+    return {"max_abs_error": float(np.abs(e).max()), "rms_error": float(np.sqrt(np.mean(e**2))),
+            "max_abs_u_over_l": float(np.abs(ua).max() / s.sample.length_mm), "unsettled_drives": failed}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m twin.fidelity", description=__doc__.split("\n")[0])
+    p.add_argument("--chord-eps", type=float, default=float("inf"))
+    p.add_argument("--chord-post-ratio", type=float, default=1.0)
+    p.add_argument("--json", action="store_true")
+    args = p.parse_args(argv)
+    law = ChordLaw(args.chord_eps, args.chord_post_ratio)
+    out: dict[str, Any] = {"chord_eps": law.eps_c, "chord_post_ratio": law.r}
+    beam = json.loads((DATA / "fine_reference.json").read_text())["single_beam"]
+    currents = [c["current_ma"] for c in beam[0]["cases"]]
+    flat, warm = fast_beam(currents, law), fast_beam(sorted(set(WARM_PATH_MA) | set(currents)), law, warm=True)
+    out["beam"] = [{"current_ma": i, "fast_flat_mm": flat[i], "fast_warm_mm": warm[i],
+                    **{f"fine_ds{e['settings']['ds_mm']}_mm": c["node_dz_mm"]
+                       for e in beam for c in e["cases"] if c["current_ma"] == i}} for i in currents]
+    mesh = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
+    vs = [c["volts"] for c in mesh["cases"]]
+    out["mesh"] = [{"volts": v, "fine_mm": c["node_dz_mm"], "fast_mm": f.tolist(), "fast_no_gravity_mm": g.tolist()}
+                   for v, c, f, g in zip(vs, mesh["cases"], fast_mesh(mesh["sample"], vs, law),
+                                         fast_mesh(mesh["sample"], vs, law, gravity=False), strict=True)]
+    out["linearity"] = {name: linearity(name, law) for name in ("4x4", "2x2-nonlinear")}
+    if args.json:
+        print(json.dumps(out, indent=1))
+        return 0
+    print(f"chord law: eps_c {law.eps_c}, post ratio {law.r}")
+    for row in out["beam"]:
+        fine = "  ".join(f"{k} {v:.4f}" for k, v in row.items() if k.startswith("fine"))
+        print(f"1x8 beam {row['current_ma']:6.2f} mA: fast {row['fast_flat_mm']:.4f} "
+              f"(warm path {row['fast_warm_mm']:.4f})  {fine}")
+    for row in out["mesh"]:
+        print(f"2x2 {row['volts']}: fine {np.round(row['fine_mm'], 3)}  fast {np.round(row['fast_mm'], 3)}"
+              f"  fast without gravity {np.round(row['fast_no_gravity_mm'], 3)}")
+    for name, lin in out["linearity"].items():
+        print(f"linearity {name}: max |e| {100 * lin['max_abs_error']:.2f}% L, RMS {100 * lin['rms_error']:.2f}% L"
+              f" (largest |u| {100 * lin['max_abs_u_over_l']:.1f}% L; {lin['unsettled_drives']} drives did not settle)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
