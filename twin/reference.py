@@ -61,13 +61,15 @@ class FineSettings:
 @dataclass(frozen=True)
 class FineResult:
     """Settled node heights ``node_z_mm`` (K,) (extrapolated limit), the last simulated heights,
-    steps, wall time and whether the criterion was met."""
+    steps, wall time, whether the criterion was met, and the largest relative stretch of any rod
+    edge (the edge constraints are soft: this says how well the rods kept their length)."""
 
     node_z_mm: NDArray[np.float64]
     simulated_z_mm: NDArray[np.float64]
     steps: int
     wall_s: float
     converged: bool
+    max_edge_stretch: float = 0.0
 
 
 class FineModel:
@@ -158,7 +160,8 @@ class FineModel:
             if moved < s.tol_mm and gap < s.gap_frac * scale:
                 converged = True
                 break
-        return FineResult(limit, hist[-1], steps, time.perf_counter() - t0, converged)
+        stretch = float(np.abs(self.data.flexedge_length / self.model.flexedge_length0 - 1.0).max())
+        return FineResult(limit, hist[-1], steps, time.perf_counter() - t0, converged, stretch)
 
 
 def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5),
@@ -173,8 +176,10 @@ def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5,
     for i in currents_ma:
         r = fine.settle(beam_currents_for(sample, "row3", i))
         cases.append({"current_ma": i, "node_dz_mm": float(r.node_z_mm[k]), "steps": r.steps,
-                      "wall_s": round(r.wall_s, 1), "converged": r.converged})
-        print(f"ds {ds_mm} mm, {i} mA: {r.node_z_mm[k]:.4f} mm ({r.steps} steps, {r.wall_s:.0f} s)", flush=True)
+                      "wall_s": round(r.wall_s, 1), "converged": r.converged,
+                      "max_edge_stretch": r.max_edge_stretch})
+        print(f"ds {ds_mm} mm, {i} mA: {r.node_z_mm[k]:.4f} mm ({r.steps} steps, {r.wall_s:.0f} s, "
+              f"edges stretched up to {100 * r.max_edge_stretch:.3f}%)", flush=True)
     return {"sample": "1x8-beams", "chain": "row3", "node": "n3_0", "settings": settings.__dict__,
             "cases": cases}
 
@@ -203,8 +208,10 @@ def mesh_cases(sample_name: str = "2x2-nonlinear", volts: tuple[tuple[float, ...
         r = fine.settle(net.current_matrix @ np.asarray(v, dtype=float))
         dz = r.node_z_mm - base.node_z_mm
         cases.append({"volts": list(v), "node_dz_mm": dz.tolist(), "steps": r.steps,
-                      "wall_s": round(r.wall_s, 1), "converged": r.converged})
-        print(f"{sample_name} {v}: {np.round(dz, 4)} ({r.steps} steps, {r.wall_s:.0f} s)", flush=True)
+                      "wall_s": round(r.wall_s, 1), "converged": r.converged,
+                      "max_edge_stretch": r.max_edge_stretch})
+        print(f"{sample_name} {v}: {np.round(dz, 4)} ({r.steps} steps, {r.wall_s:.0f} s, "
+              f"edges stretched up to {100 * r.max_edge_stretch:.3f}%)", flush=True)
     return {"sample": sample_name, "settings": settings.__dict__, "base_z_mm": base.node_z_mm.tolist(),
             "cases": cases}
 
