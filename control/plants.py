@@ -149,10 +149,6 @@ def make_measure(source: str, scn: Scenario, backend: Backend, calibration: Path
     return vision_measure(backend, get_sample(scn.sample), calibration)
 
 
-def zero_volts(scn: Scenario) -> np.ndarray:
-    return np.zeros(get_sample(scn.sample).n_ports)
-
-
 class TruthOnly:
     """A twin backend whose frames carry ground truth and 8 x 8 grey images instead of renders.
 

@@ -190,17 +190,6 @@ def ideal_extrinsics(
     return rot, -rot @ data.cam_xpos[cid]
 
 
-def ideal_stereo(
-    model: mujoco.MjModel, data: mujoco.MjData
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Ideal stereo extrinsics (R (3, 3), T (3,) mm) taking left-camera to right-camera
-    coordinates, OpenCV's ``stereoCalibrate`` convention: x_right = R x_left + T."""
-    r_l, t_l = ideal_extrinsics(model, data, "left")
-    r_r, t_r = ideal_extrinsics(model, data, "right")
-    rot = r_r @ r_l.T
-    return rot, t_r - rot @ t_l
-
-
 # ----- files -------------------------------------------------------------------------------------
 
 

@@ -270,10 +270,3 @@ def get_sample(name: str) -> Sample:
         return PRESETS[name]
     except KeyError:
         raise ConfigError(f"unknown sample '{name}'; choose one of: {', '.join(PRESETS)}") from None
-
-
-def with_overrides(sample: Sample, overrides: dict[str, str]) -> Sample:
-    """Apply ``--set`` style overrides (keys ``sample.*``, ``serpentine.*``, ``pi.*``, ``au.*``)."""
-    from twin.overrides import apply_overrides
-
-    return apply_overrides(sample, overrides)
