@@ -165,11 +165,12 @@ class FineModel:
 
 
 def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5),
-                      follower: bool = True) -> dict[str, object]:
+                      follower: bool = True, timestep_ms: float = 0.1, mass_scale: float = 100.0) -> dict[str, object]:
     """Fine reference of one beam of the ``1x8-beams`` preset (row 3, no gravity) under several
     currents, each settled from the previous one (a continuation in load)."""
     sample = get_sample("1x8-beams")
-    settings = FineSettings(ds_mm=ds_mm, gravity=False, max_steps=150_000, follower=follower)
+    settings = FineSettings(ds_mm=ds_mm, timestep_ms=timestep_ms, gravity=False, max_steps=150_000,
+                            follower=follower, mass_scale=mass_scale)
     fine = FineModel(sample, FieldSpec(), settings, only_chains=("row3",))
     k = fine.nodes.index(sample.node_names.index("n3_0"))
     cases = []
@@ -221,13 +222,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
     p.add_argument("--what", choices=("beam", "mesh", "all"), default="beam")
-    p.add_argument("--dt", type=float, default=0.1, help="mesh cases: time step (ms)")
-    p.add_argument("--mass-scale", type=float, default=100.0, help="mesh cases: rod mass factor")
+    p.add_argument("--dt", type=float, default=0.1, help="time step (ms)")
+    p.add_argument("--mass-scale", type=float, default=100.0, help="rod mass factor (1: the true mass)")
     p.add_argument("--dead-load", action="store_true", help="beam cases: Lorentz forces from the rest shape")
     args = p.parse_args(argv)
     data: dict[str, object] = {}
     if args.what in ("beam", "all"):
-        data["single_beam"] = [single_beam_cases(ds, follower=not args.dead_load) for ds in args.ds]
+        data["single_beam"] = [single_beam_cases(ds, follower=not args.dead_load, timestep_ms=args.dt,
+                                                 mass_scale=args.mass_scale) for ds in args.ds]
     if args.what in ("mesh", "all"):
         data["mesh"] = [mesh_cases(ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
