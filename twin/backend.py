@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -28,7 +29,9 @@ from twin.models.scene import add_scene
 from twin.perturb import Perturbation
 from twin.pose import RodPoser
 from twin.samples import Sample
+from twin.statics import corot_solver
 from twin.statics.chord import ChordLaw
+from twin.statics.corot_solver import PIECE_MM
 from twin.statics.solver import TangentCache, build_reduced, solve_static
 
 
@@ -39,7 +42,9 @@ class SimSpec:
     update of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off;
     ``chord_eps`` / ``chord_post_ratio``: the chord-stretch law (:mod:`twin.statics.chord`; the
     default ``inf`` is the exact chord stretch; ``0.0027`` / ``0.001`` is the softening law fitted to
-    the fine reference, see the README)."""
+    the fine reference, see the README); ``model``: ``superelement`` (two small-rotation
+    superelements per segment, fast) or ``corot`` (corotational pieces of ``piece_mm`` arc length,
+    geometrically exact, much slower: :mod:`twin.statics.corot_solver`)."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3
@@ -48,6 +53,8 @@ class SimSpec:
     gravity: bool = True
     chord_eps: float = float("inf")
     chord_post_ratio: float = 1.0
+    model: str = "superelement"
+    piece_mm: float = PIECE_MM
 
     def chord_law(self) -> ChordLaw:
         try:
@@ -77,14 +84,20 @@ class TwinBackend:
     def __post_init__(self) -> None:
         p = self.perturbation
         self.network = build_network(self.sample, cut=p.cut)
-        self.reduced = build_reduced(
-            self.sample, self.field_spec, cut=p.cut, point_masses=p.point_masses,
-            node_joint=self.sim.node_joint, ds_mm=self.sim.ds_mm, gravity=self.sim.gravity,
-            chord_law=self.sim.chord_law(),
-        )
+        common = {"cut": p.cut, "point_masses": p.point_masses, "node_joint": self.sim.node_joint,
+                  "ds_mm": self.sim.ds_mm, "gravity": self.sim.gravity}
+        if self.sim.model == "corot":
+            self.reduced: Any = corot_solver.build_corot(self.sample, self.field_spec, piece_mm=self.sim.piece_mm,
+                                                         **common)
+            self._solve: Any = corot_solver.solve_static
+        elif self.sim.model == "superelement":
+            self.reduced = build_reduced(self.sample, self.field_spec, chord_law=self.sim.chord_law(), **common)
+            self._solve = solve_static
+        else:
+            raise ConfigError(f"sim.model must be 'superelement' or 'corot', got {self.sim.model!r}")
         zero = np.zeros(len(self.sample.beams))
         self._tangent = TangentCache()
-        self._q_ref = solve_static(self.reduced, zero, tol_mm=self.sim.tol_mm, cache=self._tangent).q
+        self._q_ref = self._solve(self.reduced, zero, tol_mm=self.sim.tol_mm, cache=self._tangent).q
         self._q = self._q_ref.copy()
         self._volts = np.zeros(self.sample.n_ports)
         self._current = zero
@@ -110,7 +123,7 @@ class TwinBackend:
         """Steady state under ``volts`` (no limit check: use :meth:`apply` for commands)."""
         t0 = time.perf_counter()
         current = self.network.current_matrix @ np.asarray(volts, dtype=float)
-        res = solve_static(self.reduced, current, None if from_flat else self._q, tol_mm=self.sim.tol_mm,
+        res = self._solve(self.reduced, current, None if from_flat else self._q, tol_mm=self.sim.tol_mm,
                            cache=self._tangent)
         self._q, self._volts, self._current = res.q, np.asarray(volts, dtype=float), current
         self.last = SettleStats(res.iterations, time.perf_counter() - t0)

@@ -10,7 +10,9 @@ Prints the figures the README quotes in "Where they disagree" and "Linearity":
   u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2.
 
 ``--chord-eps`` / ``--chord-post-ratio`` select the chord law (default: exact; the softening law
-of the README is ``--chord-eps 0.0027 --chord-post-ratio 0.001``).
+of the README is ``--chord-eps 0.0027 --chord-post-ratio 0.001``). The same beam and mesh cases
+are solved by the corotational model (``sim.model=corot``) with pieces of ``--piece-mm`` and of
+half that (its convergence); ``--no-corot`` leaves them out.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from control.errors import DeviceError
 from twin.actuation.field import FieldSpec
 from twin.actuation.network import build_network
 from twin.samples import Sample, get_sample
+from twin.statics import corot_solver
 from twin.statics.chord import ChordLaw
 from twin.statics.solver import TangentCache, build_reduced, solve_static
 
@@ -38,16 +41,25 @@ def beam_currents_for(sample: Sample, chain: str, current_ma: float) -> NDArray[
     return np.array([current_ma if b.name.split(".")[0] == chain else 0.0 for b in sample.beams])
 
 
-def fast_beam(currents_ma: list[float], law: ChordLaw | None = None, warm: bool = False) -> dict[float, float]:
+def _model(s: Sample, gravity: bool, law: ChordLaw | None, piece_mm: float | None) -> tuple[Any, Any]:
+    """The superelement model (``piece_mm`` None) or the corotational one, and its solver."""
+    if piece_mm is None:
+        return build_reduced(s, FieldSpec(), gravity=gravity, chord_law=law), solve_static
+    return corot_solver.build_corot(s, FieldSpec(), gravity=gravity, piece_mm=piece_mm), corot_solver.solve_static
+
+
+def fast_beam(currents_ma: list[float], law: ChordLaw | None = None, warm: bool = False,
+              piece_mm: float | None = None) -> dict[float, float]:
     """Midpoint height (mm) of the ``1x8-beams`` row-3 beam, no gravity, per current (mA); with
-    ``warm`` each solve starts from the previous one, in the order given (a load path)."""
+    ``warm`` each solve starts from the previous one, in the order given (a load path).
+    ``piece_mm``: use the corotational model with pieces of that length."""
     s = get_sample("1x8-beams")
-    red = build_reduced(s, FieldSpec(), gravity=False, chord_law=law)
+    red, solve = _model(s, False, law, piece_mm)
     k = s.node_names.index("n3_0")
     out: dict[float, float] = {}
     q = None
     for i in currents_ma:
-        res = solve_static(red, beam_currents_for(s, "row3", i), q if warm else None)
+        res = solve(red, beam_currents_for(s, "row3", i), q if warm else None)
         q = res.q
         out[i] = float(res.q[red.node_dof[k, 2]])
     return out
@@ -58,14 +70,15 @@ WARM_PATH_MA = [0.05, 0.5, 1.0, 5.0, 13.75, 27.5]
 
 
 def fast_mesh(sample_name: str, volts: list[list[float]], law: ChordLaw | None = None,
-              gravity: bool = True) -> list[NDArray[np.float64]]:
-    """Node heights (mm) relative to the 0 V state, per port-voltage vector."""
+              gravity: bool = True, piece_mm: float | None = None) -> list[NDArray[np.float64]]:
+    """Node heights (mm) relative to the 0 V state, per port-voltage vector (each solved from the
+    0 V state)."""
     s = get_sample(sample_name)
-    red = build_reduced(s, FieldSpec(), gravity=gravity, chord_law=law)
+    red, solve = _model(s, gravity, law, piece_mm)
     a = build_network(s).current_matrix
-    q0 = solve_static(red, np.zeros(len(s.beams))).q
+    q0 = solve(red, np.zeros(len(s.beams))).q
     nodes = red.node_dof[:, 2]
-    return [solve_static(red, a @ np.asarray(v, dtype=float), q0).q[nodes] - q0[nodes] for v in volts]
+    return [solve(red, a @ np.asarray(v, dtype=float), q0).q[nodes] - q0[nodes] for v in volts]
 
 
 def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_test: int = 30,
@@ -103,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.fidelity", description=__doc__.split("\n")[0])
     p.add_argument("--chord-eps", type=float, default=float("inf"))
     p.add_argument("--chord-post-ratio", type=float, default=1.0)
+    p.add_argument("--piece-mm", type=float, default=corot_solver.PIECE_MM)
+    p.add_argument("--no-corot", action="store_true")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     law = ChordLaw(args.chord_eps, args.chord_post_ratio)
@@ -118,18 +133,27 @@ def main(argv: list[str] | None = None) -> int:
     out["mesh"] = [{"volts": v, "fine_mm": c["node_dz_mm"], "fast_mm": f.tolist(), "fast_no_gravity_mm": g.tolist()}
                    for v, c, f, g in zip(vs, mesh["cases"], fast_mesh(mesh["sample"], vs, law),
                                          fast_mesh(mesh["sample"], vs, law, gravity=False), strict=True)]
+    if not args.no_corot:
+        pieces = [args.piece_mm, args.piece_mm / 2]
+        beams = {p: fast_beam(currents, piece_mm=p) for p in pieces}
+        for row in out["beam"]:
+            for p in pieces:
+                row[f"corot_{p:g}mm_mm"] = beams[p][row["current_ma"]]
+        for row, c in zip(out["mesh"], fast_mesh(mesh["sample"], vs, piece_mm=args.piece_mm), strict=True):
+            row[f"corot_{args.piece_mm:g}mm_mm"] = c.tolist()
     out["linearity"] = {name: linearity(name, law) for name in ("4x4", "2x2-nonlinear")}
     if args.json:
         print(json.dumps(out, indent=1))
         return 0
     print(f"chord law: eps_c {law.eps_c}, post ratio {law.r}")
     for row in out["beam"]:
-        fine = "  ".join(f"{k} {v:.4f}" for k, v in row.items() if k.startswith("fine"))
+        fine = "  ".join(f"{k} {v:.4f}" for k, v in row.items() if k.startswith(("fine", "corot")))
         print(f"1x8 beam {row['current_ma']:6.2f} mA: fast {row['fast_flat_mm']:.4f} "
               f"(warm path {row['fast_warm_mm']:.4f})  {fine}")
     for row in out["mesh"]:
         print(f"2x2 {row['volts']}: fine {np.round(row['fine_mm'], 3)}  fast {np.round(row['fast_mm'], 3)}"
-              f"  fast without gravity {np.round(row['fast_no_gravity_mm'], 3)}")
+              f"  fast without gravity {np.round(row['fast_no_gravity_mm'], 3)}"
+              + "".join(f"  {k} {np.round(v, 3)}" for k, v in row.items() if k.startswith("corot")))
     for name, lin in out["linearity"].items():
         print(f"linearity {name}: max |e| {100 * lin['max_abs_error']:.2f}% L, RMS {100 * lin['rms_error']:.2f}% L"
               f" (largest |u| {100 * lin['max_abs_u_over_l']:.1f}% L; {lin['unsettled_drives']} drives did not settle)")

@@ -7,6 +7,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from twin.models.device import DeviceLayout
+from twin.statics.corot import frames
+from twin.statics.corot_solver import CorotModel
 from twin.statics.solver import Reduced
 
 
@@ -22,10 +24,39 @@ def half_displacements(red: Reduced, q: NDArray[np.float64], beam_current_ma: ND
     return out
 
 
+def piece_displacements(red: CorotModel, q: NDArray[np.float64], beam_current_ma: NDArray[np.float64]) -> list[
+        NDArray[np.float64]]:
+    """Per corotational piece, (n+1, 3) translations of its fine vertices: the corotated linear
+    recovery ``x_j = x_a + R_e (P_j + T_j d + u_j)``, ``u_j`` the interior deflection under the
+    piece's own loads with its ends held."""
+    pcs = red.pieces
+    qe = np.where(red.dof >= 0, q[np.maximum(red.dof, 0)], 0.0)
+    rot, d = frames(qe, pcs.const["chord"])
+    cur = np.asarray(beam_current_ma, dtype=float)
+    out = []
+    for h, pc in enumerate(pcs.pieces):
+        rel = pc.points - pc.points[0]
+        local = rel + np.einsum("jkc,c->jk", pc.t[:, :, 3:], d[h, 3:]) + cur[pc.beam] * pc.u_ma + pc.u_c
+        out.append(qe[h, 0:3] + local @ rot[h].T - rel)
+    return out
+
+
+def _spans(red: Reduced | CorotModel) -> list[tuple[int, int, int]]:
+    """(beam, first, last fine vertex) of every half-segment or piece, in the stacked order."""
+    if isinstance(red, CorotModel):
+        return [(pc.beam, pc.first, pc.last) for pc in red.pieces.pieces]
+    out = []
+    for h in red.halves:
+        n = len(h.points) - 1
+        first = 0 if not out or out[-1][0] != h.beam else out[-1][2]
+        out.append((h.beam, first, first + n))
+    return out
+
+
 class RodPoser:
     """Writes rod vertex positions into ``data.qpos`` from a fast-model state."""
 
-    def __init__(self, model: mujoco.MjModel, layout: DeviceLayout, red: Reduced):
+    def __init__(self, model: mujoco.MjModel, layout: DeviceLayout, red: Reduced | CorotModel):
         self.red = red
         self._qadr: list[NDArray[np.int64]] = []
         self._sel: list[NDArray[np.int64]] = []
@@ -45,26 +76,34 @@ class RodPoser:
 
     def rod_displacements(self, q: NDArray[np.float64], beam_current_ma: NDArray[np.float64]) -> list[
             NDArray[np.float64]]:
-        """Per rod, (n+1, 3) vertex translations interpolated from the half-segments' fine points."""
-        halves = half_displacements(self.red, q, beam_current_ma)
+        """Per rod, (n+1, 3) vertex translations interpolated from the model's fine points."""
+        if isinstance(self.red, CorotModel):
+            parts = piece_displacements(self.red, q, beam_current_ma)
+        else:
+            parts = half_displacements(self.red, q, beam_current_ma)
         if self._gather is None:
-            self._gather = self._gather_tables([len(h) for h in halves])
-        allp = np.vstack(halves)
+            self._gather = self._gather_tables([len(p) for p in parts])
+        allp = np.vstack(parts)
         return [(1 - w) * allp[i] + w * allp[i + 1] for i, w in self._gather]
 
     def _gather_tables(self, sizes: list[int]) -> list[tuple[NDArray[np.int64], NDArray[np.float64]]]:
-        """Per rod, the row of each vertex's lower neighbour in the stacked half points, and its weight."""
+        """Per rod, the row of each vertex's lower neighbour in the stacked fine points, and its weight."""
         offs = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        spans = _spans(self.red)
+        by_beam: dict[int, list[int]] = {}
+        for h, (beam, _, _) in enumerate(spans):
+            by_beam.setdefault(beam, []).append(h)
         out = []
         for rod in self._rods:
             rows, weights = [], []
             for bi, f in zip(rod.beam, rod.frac, strict=True):
-                which, loc = (0, 2 * f) if f <= 0.5 else (1, 2 * f - 1)
-                h = 2 * int(bi) + which
-                x = loc * (sizes[h] - 1)
-                i0 = min(int(np.floor(x)), sizes[h] - 2)
+                mine = by_beam[int(bi)]
+                x = float(f) * spans[mine[-1]][2]  # fine vertex coordinate along the segment
+                h = next((k for k in mine if x <= spans[k][2]), mine[-1])
+                loc = x - spans[h][1]
+                i0 = min(int(np.floor(loc)), sizes[h] - 2)
                 rows.append(offs[h] + i0)
-                weights.append(x - i0)
+                weights.append(loc - i0)
             out.append((np.array(rows, dtype=np.int64), np.array(weights)[:, None]))
         return out
 

@@ -49,6 +49,49 @@ class Reduced:
     chord_law: ChordLaw = field(default_factory=ChordLaw)
 
 
+def point_mass_indices(sample: Sample, point_masses: tuple[tuple[str, float, float], ...]) -> list[
+        tuple[int, float, float]]:
+    """(beam name, arc fraction, mass mg) -> (beam index, fraction, mass), names checked."""
+    names = [b.name for b in sample.beams]
+    out = []
+    for beam, frac, mass in point_masses:
+        if beam not in names:
+            raise ConfigError(f"mass: no beam named '{beam}' in sample {sample.name}")
+        out.append((names.index(beam), float(frac), float(mass)))
+    return out
+
+
+class DofNumbering:
+    """Global dof numbers: 3 translations per node, rotations per node and axis ('pin') or shared
+    ('rigid'); ports are clamped (-1). ``new(n)`` hands out the next n numbers."""
+
+    def __init__(self, sample: Sample, node_joint: str):
+        if node_joint not in ("pin", "rigid"):
+            raise ConfigError(f"sim.node_joint must be 'pin' or 'rigid', got {node_joint!r}")
+        self.count = 0
+        self.node_t = {name: self.new(3) for name in sample.node_names}
+        self.node_r: dict[tuple[str, str], list[int]] = {}
+        for name in sample.node_names:
+            if node_joint == "rigid":
+                shared = self.new(3)
+                self.node_r[(name, "row")] = self.node_r[(name, "col")] = shared
+            else:
+                self.node_r[(name, "row")] = self.new(3)
+                if sample.sample.column_beams:
+                    self.node_r[(name, "col")] = self.new(3)
+
+    def new(self, n: int) -> list[int]:
+        out = list(range(self.count, self.count + n))
+        self.count += n
+        return out
+
+    def point_dofs(self, name: str, axis: str) -> list[int]:
+        """Translation and rotation dofs of a node seen from a row or column beam; -1 at a port."""
+        if name in self.node_t:
+            return self.node_t[name] + self.node_r[(name, axis)]
+        return [-1] * 6
+
+
 def build_reduced(
     sample: Sample,
     field_spec: FieldSpec,
@@ -61,38 +104,10 @@ def build_reduced(
     chord_law: ChordLaw | None = None,
 ) -> Reduced:
     """Condense and assemble. ``point_masses``: (beam name, arc fraction, mass mg)."""
-    if node_joint not in ("pin", "rigid"):
-        raise ConfigError(f"sim.node_joint must be 'pin' or 'rigid', got {node_joint!r}")
-    names = [b.name for b in sample.beams]
-    pm = []
-    for beam, frac, mass in point_masses:
-        if beam not in names:
-            raise ConfigError(f"mass: no beam named '{beam}' in sample {sample.name}")
-        pm.append((names.index(beam), float(frac), float(mass)))
+    pm = point_mass_indices(sample, point_masses)
     pairs = build_halves(sample, field_spec, ds_mm, tuple(pm), gravity)
-    counter = [0]
-
-    def new(n: int) -> list[int]:
-        out = list(range(counter[0], counter[0] + n))
-        counter[0] += n
-        return out
-
-    node_t = {name: new(3) for name in sample.node_names}
-    node_r: dict[tuple[str, str], list[int]] = {}
-    for name in sample.node_names:
-        if node_joint == "rigid":
-            shared = new(3)
-            node_r[(name, "row")] = node_r[(name, "col")] = shared
-        else:
-            node_r[(name, "row")] = new(3)
-            if sample.sample.column_beams:
-                node_r[(name, "col")] = new(3)
-
-    def point_dofs(name: str, axis: str) -> list[int]:
-        if name in node_t:
-            return node_t[name] + node_r[(name, axis)]
-        return [-1] * 6
-
+    num = DofNumbering(sample, node_joint)
+    new, point_dofs, node_t = num.new, num.point_dofs, num.node_t
     halves: list[Half] = []
     dofs: list[list[int]] = []
     for seg, (ha, hb) in zip(sample.beams, pairs, strict=True):
@@ -102,7 +117,7 @@ def build_reduced(
         dofs += [point_dofs(seg.start, seg.axis) + mid_a, mid_b + point_dofs(seg.end, seg.axis)]
     dof = np.array(dofs, dtype=np.int64)
     beam_of = np.array([h.beam for h in halves], dtype=np.int64)
-    n_dof = counter[0]
+    n_dof = num.count
     mass = _assemble_matrix(dof, np.stack([h.mass for h in halves]), n_dof)
     red = Reduced(
         sample, tuple(halves), dof, n_dof, np.array([node_t[n] for n in sample.node_names]),

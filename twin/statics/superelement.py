@@ -71,16 +71,16 @@ class Half:
 
 
 @dataclass(frozen=True)
-class _Condensed:
+class Condensed:
     k: NDArray[np.float64]  # (12, 12)
     t: NDArray[np.float64]  # (6(n-1), 12) interior dofs per boundary dof
     k_ii_lu: tuple[NDArray[np.float64], NDArray[np.float64]]  # scipy lu_factor of K_ii
 
 
-_CACHE: dict[tuple[object, ...], _Condensed] = {}
+_CACHE: dict[tuple[object, ...], Condensed] = {}
 
 
-def _condensed(sec: Section, points: NDArray[np.float64]) -> _Condensed:
+def condensed_chain(sec: Section, points: NDArray[np.float64]) -> Condensed:
     """Stiffness condensation of a chain, cached by section and (rounded) shape."""
     from scipy.linalg import lu_factor
 
@@ -99,7 +99,7 @@ def _condensed(sec: Section, points: NDArray[np.float64]) -> _Condensed:
     k_ib = k[np.ix_(i, b)]
     t = lu_solve(lu, -k_ib)
     kc = k[np.ix_(b, b)] + k_ib.T @ t
-    out = _Condensed(0.5 * (kc + kc.T), t, lu)
+    out = Condensed(0.5 * (kc + kc.T), t, lu)
     if len(_CACHE) > 256:
         _CACHE.clear()
     _CACHE[key] = out
@@ -118,7 +118,7 @@ def condense(
     from scipy.linalg import lu_solve
 
     n = len(points) - 1
-    cond = _condensed(sec, points)
+    cond = condensed_chain(sec, points)
     t = cond.t
     b = np.r_[0:6, 6 * n : 6 * n + 6]
     i = np.r_[6 : 6 * n]

@@ -1,0 +1,101 @@
+"""The corotational piece model (``twin.statics.corot`` / ``pieces``) against independent references.
+
+- rigid motions of every piece, however large, cost no strain energy;
+- in the small-load limit it equals the linear condensation (linear elasticity);
+- its Lorentz potential's virtual work equals that of the vertex forces ``I dl x B`` computed
+  from the wire's current shape (follower loads; finite differences);
+- the assembled gradient equals finite differences of the assembled energy.
+"""
+
+import numpy as np
+import pytest
+import scipy.sparse.linalg as spla
+from scipy.spatial.transform import Rotation
+
+from twin.actuation.field import FieldSpec
+from twin.actuation.lorentz import MA_MM_T_TO_MN
+from twin.fidelity import beam_currents_for
+from twin.pose import piece_displacements
+from twin.samples import get_sample
+from twin.statics import corot
+from twin.statics.corot_solver import Assembler, build_corot, solve_static
+
+
+@pytest.fixture(scope="module")
+def beam_model():
+    return build_corot(get_sample("1x8-beams"), FieldSpec(), gravity=False, piece_mm=1.0)
+
+
+def _rigid_qe(red, rot: Rotation, shift: np.ndarray) -> np.ndarray:
+    """End dofs of every piece under one rigid motion of the whole sample."""
+    out = np.zeros((len(red.pieces.pieces), 12))
+    phi = rot.as_rotvec()
+    for h, pc in enumerate(red.pieces.pieces):
+        for k, x in ((0, pc.points[0]), (6, pc.points[-1])):
+            out[h, k : k + 3] = rot.apply(x) + shift - x
+            out[h, k + 3 : k + 6] = phi
+    return out
+
+
+def test_large_rigid_motions_cost_no_strain_energy(beam_model):
+    red = beam_model
+    data = red.pieces.data(np.zeros(len(red.sample.beams)))  # no loads: energy = strain energy
+    for angle in (0.3, 1.2, 2.5):
+        rot = Rotation.from_rotvec(angle * np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]))
+        e = corot.energies(_rigid_qe(red, rot, np.array([0.4, -1.0, 2.0])), data)
+        assert np.abs(e).max() < 1e-12
+
+
+def test_small_load_limit_equals_the_linear_condensation(beam_model):
+    red = beam_model
+    s = red.sample
+    k = s.node_names.index("n3_0")
+    cur = beam_currents_for(s, "row3", 1.0)
+    _, g, h = Assembler(red, red.pieces.data(cur)).terms(np.zeros(red.n_dof))
+    linear = -spla.spsolve(h.tocsc(), g)[red.node_dof[k, 2]]  # K u = f of the condensed pieces
+    tiny = 1e-4
+    z = solve_static(red, cur * tiny).q[red.node_dof[k, 2]] / tiny
+    assert z == pytest.approx(linear, rel=1e-4)
+    assert linear == pytest.approx(0.755, rel=0.01)  # mm per mA, the former linear superelements
+
+
+def test_lorentz_potential_does_the_work_of_the_follower_forces_on_the_current_wire(beam_model):
+    red = beam_model
+    s = red.sample
+    cur = beam_currents_for(s, "row3", 20.0)
+    q = solve_static(red, cur).q  # a large deflection: legs tilted far out of plane
+    data = red.pieces.data(cur)
+    data["k"] = np.zeros_like(data["k"])  # the load potential alone
+    asm = Assembler(red, data)
+    rng = np.random.default_rng(1)
+    dq = rng.normal(size=red.n_dof) * 1e-6
+    dv = (asm.energy(q + dq) - asm.energy(q - dq)) / 2  # dV along dq
+
+    work = 0.0
+    zero = np.zeros(len(s.beams))
+    plus, minus = piece_displacements(red, q + dq, zero), piece_displacements(red, q - dq, zero)
+    here = piece_displacements(red, q, zero)
+    for h, pc in enumerate(red.pieces.pieces):
+        x = pc.points + here[h]
+        dx = (plus[h] - minus[h]) / 2
+        bvec = red.pieces.per_ma["b"][h] / MA_MM_T_TO_MN  # the (uniform) field, T
+        edge_f = MA_MM_T_TO_MN * cur[pc.beam] * np.cross(np.diff(x, axis=0), bvec)
+        f = np.zeros_like(x)
+        f[:-1] += 0.5 * edge_f
+        f[1:] += 0.5 * edge_f
+        work += float(np.sum(f * dx))
+    assert dv == pytest.approx(-work, rel=1e-4, abs=1e-15)
+
+
+def test_assembled_gradient_matches_finite_differences():
+    s = get_sample("2x2-nonlinear")
+    red = build_corot(s, FieldSpec(), piece_mm=2.0, cut=("row0.1",))
+    rng = np.random.default_rng(0)
+    asm = Assembler(red, red.pieces.data(rng.uniform(-10, 10, len(s.beams))))
+    q = rng.normal(size=red.n_dof) * 0.05
+    g = asm.gradient(q)
+    for j in rng.choice(red.n_dof, 8, replace=False):
+        e = np.zeros(red.n_dof)
+        e[j] = 1e-6
+        fd = (asm.energy(q + e) - asm.energy(q - e)) / 2e-6
+        assert g[j] == pytest.approx(fd, rel=1e-5, abs=1e-9)

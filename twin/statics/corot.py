@@ -1,0 +1,175 @@
+"""Geometrically exact energy of corotational serpentine pieces (JAX: exact gradients and Hessians).
+
+Each beam segment's fine serpentine is cut into short pieces (``twin.statics.pieces``). A piece's
+linear condensed stiffness ``K`` (exact for small strain, from the Euler-Bernoulli frame chain) acts
+on its *local* deformation: the end rotations and the chord stretch measured in a frame ``R_e``
+that follows the piece (the mid rotation of its two end frames, turned so that it carries the
+reference chord onto the current chord). Rigid motions of a piece cost nothing however large, so
+the legs of a serpentine may twist and tilt far out of plane; only the strain inside each short
+piece must stay small. That is the corotational formulation (Crisfield; Rankin and Nour-Omid)
+applied to condensed superelements.
+
+Loads are potentials, so the equilibrium is a stationary point of one total energy:
+
+- gravity and the first-order Lorentz load are dead loads on the piece's fine vertices, which
+  move as ``x_j = x_a + R_e (P_j + T_j d)`` (``P_j``: reference position relative to end a;
+  ``T_j``: the condensation's interior recovery; ``d``: local deformation);
+- the Lorentz load follows the wire: with constant currents the forces ``I dl x B`` of a network
+  whose ports are clamped derive from ``-I B . A``, ``A = 1/2 sum x_j x x_(j+1)`` the vector area
+  of the wire (the end terms cancel at every node by Kirchhoff's current law). Its part beyond
+  first order in the displacements ``u_j``, ``-1/2 I B . sum u_j x u_(j+1)``, is added with the
+  piece's mean field (exact for a uniform field; first-order exact for any field).
+
+Units: mm, mN, mN mm; rotations as rotation vectors (rad) of the nodes' frames from the flat
+reference, so the state is a plain vector and a flat start is ``q = 0``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from numpy.typing import NDArray
+
+jax.config.update("jax_enable_x64", True)
+
+_EPS3 = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS3[_i, _j, _k], _EPS3[_i, _k, _j] = 1.0, -1.0
+EPS = jnp.asarray(_EPS3)
+
+#: the per-piece arrays the energy reads, in this order (see ``twin.statics.pieces.Pieces``)
+FIELDS = ("k", "chord", "f_tot", "f_p", "f_t", "b", "w0", "q2", "h1", "h1p")
+
+
+def _quat_from_rotvec(phi: Any) -> Any:
+    t2 = phi @ phi
+    small = t2 < 1e-8
+    t2s = jnp.where(small, 1.0, t2)
+    t = jnp.sqrt(t2s)
+    s = jnp.where(small, 0.5 - t2 / 48.0 + t2 * t2 / 3840.0, jnp.sin(0.5 * t) / t)
+    c = jnp.where(small, 1.0 - t2 / 8.0 + t2 * t2 / 384.0, jnp.cos(0.5 * t))
+    return jnp.concatenate([c[None], s * phi])
+
+
+def _qmul(a: Any, b: Any) -> Any:
+    w = a[0] * b[0] - a[1:] @ b[1:]
+    v = a[0] * b[1:] + b[0] * a[1:] + jnp.cross(a[1:], b[1:])
+    return jnp.concatenate([w[None], v])
+
+
+def _qconj(a: Any) -> Any:
+    return jnp.concatenate([a[:1], -a[1:]])
+
+
+def _qmat(q: Any) -> Any:
+    w, x, y, z = q
+    return jnp.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _rotvec_from_quat(q: Any) -> Any:
+    """Rotation vector of a unit quaternion with w > 0 (a rotation below 180 degrees)."""
+    w, v = q[0], q[1:]
+    s2 = v @ v
+    small = s2 < 1e-12 * w * w
+    s = jnp.sqrt(jnp.where(small, 1.0, s2))
+    r2 = s2 / (w * w)
+    f = jnp.where(small, 2.0 / w * (1.0 - r2 / 3.0 + r2 * r2 / 5.0), 2.0 * jnp.arctan2(s, w) / s)
+    return f * v
+
+
+def _frame(qe: Any, chord: Any) -> tuple[Any, Any]:
+    """Corotated frame (3x3) of a piece and its local deformation vector (12,).
+
+    The frame is the mid rotation of the two end frames, turned by the smallest rotation that
+    carries the reference chord onto the current chord; the local deformation is the end rotations
+    relative to it and the chord stretch.
+    """
+    qa, qb = _quat_from_rotvec(qe[3:6]), _quat_from_rotvec(qe[9:12])
+    qm = qa + qb
+    qm = qm / jnp.sqrt(qm @ qm)
+    c = chord + qe[6:9] - qe[0:3]
+    lc = jnp.sqrt(c @ c)
+    l0 = jnp.sqrt(chord @ chord)
+    c0 = _qmat(qm) @ (chord / l0)
+    ch = c / lc
+    qal = jnp.concatenate([(1.0 + c0 @ ch)[None], jnp.cross(c0, ch)])
+    qal = qal / jnp.sqrt(qal @ qal)
+    qf = _qmul(qal, qm)
+    rot = _qmat(qf)
+    th_a = _rotvec_from_quat(_qmul(_qconj(qf), qa))
+    th_b = _rotvec_from_quat(_qmul(_qconj(qf), qb))
+    d = jnp.concatenate([jnp.zeros(3), th_a, (lc - l0) * chord / l0, th_b])
+    return rot, d
+
+
+def piece_energy(qe: Any, p: dict[str, Any]) -> Any:
+    """Total potential (mN mm) of one piece for its end dofs ``qe`` (12,) and data ``p``."""
+    rot, d = _frame(qe, p["chord"])
+    strain = 0.5 * d @ (p["k"] @ d)
+    # dead loads on the vertices x_j = x_a + R_e Q_j, Q_j = P_j + T_j d
+    dead = -(p["f_tot"] @ qe[0:3]) - jnp.sum(rot * (p["f_p"] + p["f_t"] @ d))
+    # Lorentz load beyond first order: -1/2 b . sum_j u_j x u_(j+1), u_j = a + R_e Q_j - P_j
+    b = p["b"]
+    a = qe[0:3]
+    v_n = rot @ (p["chord"] + d[6:9]) - p["chord"]
+    w = p["w0"] + (p["h1"] + p["h1p"]) @ d  # sum_j Q_j (x) Q_(j+1) to first order in d
+    s_qq = jnp.einsum("rkl,kl->r", EPS, w) + (p["q2"] @ d) @ d
+    g = p["w0"] + p["h1"] @ d  # sum_j Q_j (x) P_(j+1)
+    gp = p["w0"] + p["h1p"] @ d  # sum_j P_j (x) Q_(j+1)
+    bs = (
+        b @ jnp.cross(a, v_n)
+        + (rot.T @ b) @ s_qq
+        - jnp.einsum("rkl,r,km,ml->", EPS, b, rot, g)
+        - jnp.einsum("rkl,r,lm,km->", EPS, b, rot, gp)
+        + b @ jnp.einsum("rkl,kl->r", EPS, p["w0"])
+    )
+    return strain + dead - 0.5 * bs
+
+
+def local_frames(qe: Any, chord: Any) -> tuple[Any, Any]:
+    """Frames (H, 3, 3) and local deformations (H, 12) of all pieces (for recovering vertices)."""
+    return jax.vmap(_frame)(qe, chord)
+
+
+def _piece_terms(qe: Any, p: dict[str, Any]) -> tuple[Any, Any, Any]:
+    e, g = jax.value_and_grad(piece_energy)(qe, p)
+    return e, g, jax.hessian(piece_energy)(qe, p)
+
+
+_energy_all = jax.jit(jax.vmap(piece_energy))
+_terms_all = jax.jit(jax.vmap(_piece_terms))
+_grad_all = jax.jit(jax.vmap(jax.grad(piece_energy)))
+_hess_all = jax.jit(jax.vmap(jax.hessian(piece_energy)))
+_frames_all = jax.jit(local_frames)
+
+
+def energies(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> NDArray[np.float64]:
+    """(H,) piece energies for end dofs ``qe`` (H, 12)."""
+    return np.asarray(_energy_all(qe, data))
+
+
+def gradients(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> NDArray[np.float64]:
+    return np.asarray(_grad_all(qe, data))
+
+
+def terms(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> tuple[
+        NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Energies (H,), gradients (H, 12) and Hessians (H, 12, 12) of all pieces."""
+    e, g, h = _terms_all(qe, data)
+    return np.asarray(e), np.asarray(g), np.asarray(h)
+
+
+def hessians(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> NDArray[np.float64]:
+    return np.asarray(_hess_all(qe, data))
+
+
+def frames(qe: NDArray[np.float64], chord: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    rot, d = _frames_all(qe, chord)
+    return np.asarray(rot), np.asarray(d)
