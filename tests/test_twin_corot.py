@@ -99,3 +99,18 @@ def test_assembled_gradient_matches_finite_differences():
         e[j] = 1e-6
         fd = (asm.energy(q + e) - asm.energy(q - e)) / 2e-6
         assert g[j] == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+def test_twin_backend_runs_the_corotational_model_and_renders_it():
+    from control.errors import ConfigError
+    from twin.backend import SimSpec, open_twin
+
+    s = get_sample("2x2-nonlinear")
+    with open_twin(s, sim=SimSpec(model="corot", piece_mm=1.5)) as twin:
+        twin.apply(np.array([2.0, 0, 0, 2.0, 0, 0, 0, 0]))
+        dz = twin.node_dz_mm()
+        assert dz[0] > 0.5 and dz[3] < -0.5  # the W0-E1 drive lifts n0_0, lowers n1_1
+        frame = twin.capture()
+        assert frame.left.shape == frame.right.shape and frame.left.std() > 1.0
+    with pytest.raises(ConfigError, match="sim.model"):
+        open_twin(s, sim=SimSpec(model="bogus"))

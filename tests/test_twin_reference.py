@@ -90,3 +90,31 @@ def test_fine_reference_reproduces_its_data_and_does_not_depend_on_the_timestep(
         out.append(float(r.node_z_mm[k]))
     assert out[0] == pytest.approx(ref[0.5], rel=0.005)
     assert out[1] == pytest.approx(out[0], rel=0.01)
+
+
+def test_corotational_model_within_5_percent_of_the_fine_reference_on_one_beam_flat_or_warm():
+    """The corotational model (sim.model=corot) against the fine MuJoCo rods at both of their
+    resolutions: the fine model is not mesh-converged itself (ds 0.1 vs 0.05 mm differ by up to
+    13%), so the criterion is 5% of the range the two resolutions span."""
+    from twin.statics.corot_solver import PIECE_MM
+
+    ref = _beam_data()
+    currents = sorted(ref[min(ref)])
+    flat = fast_beam(currents, piece_mm=PIECE_MM)
+    warm = fast_beam(currents, warm=True, piece_mm=PIECE_MM)  # one load path, each from the last
+    for i in currents:
+        fine = [r[i] for r in ref.values()]
+        assert 0.95 * min(fine) <= flat[i] <= 1.05 * max(fine), f"{i} mA: {flat[i]} vs {fine}"
+        assert warm[i] == pytest.approx(flat[i], rel=0.01), f"{i} mA: one equilibrium"
+    assert flat[27.5] > 4 * fast_beam([27.5])[27.5]  # the superelements' 0.81 mm: 5x too stiff
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 moves 40-60% less than the fine 2x2 (README)")
+def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
+    from twin.statics.corot_solver import PIECE_MM
+
+    data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
+    fast = fast_mesh(data["sample"], [c["volts"] for c in data["cases"]], piece_mm=PIECE_MM)
+    for case, f in zip(data["cases"], fast, strict=True):
+        fine = np.array(case["node_dz_mm"])
+        assert np.abs(f - fine).max() <= 0.05 * np.abs(fine).max(), case["volts"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import statistics
 import sys
 import time
+from typing import Any
 
 import numpy as np
 
@@ -12,12 +13,19 @@ from control.figures import emit_figures
 from twin.actuation.field import FieldSpec
 from twin.actuation.network import build_network
 from twin.samples import get_sample
-from twin.statics.solver import TangentCache, build_reduced, solve_static
+from twin.statics import corot_solver
+from twin.statics.solver import TangentCache, build_reduced
+from twin.statics.solver import solve_static as superelement_solve
 
 
-def _times(name: str, repeats: int, rng: np.random.Generator) -> tuple[float, float]:
+def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = False) -> tuple[float, float]:
     sample = get_sample(name)
-    red = build_reduced(sample, FieldSpec())
+    red: Any = corot_solver.build_corot(sample, FieldSpec()) if corot else build_reduced(sample, FieldSpec())
+    solve_static: Any = corot_solver.solve_static if corot else superelement_solve
+    if corot:  # compile the JAX kernels for this model's shapes before timing
+        asm = corot_solver.Assembler(red, corot_solver.element_loads(red, np.zeros(len(sample.beams))))
+        asm.terms(np.zeros(red.n_dof))
+        asm.energy(np.zeros(red.n_dof))
     net = build_network(sample)
     flat, warm = [], []
     for _ in range(repeats):
@@ -35,7 +43,8 @@ def _times(name: str, repeats: int, rng: np.random.Generator) -> tuple[float, fl
     return statistics.median(flat), statistics.median(warm)
 
 
-def main(json_out: bool = False, repeats: int = 15) -> int:
+def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
+    """Superelement medians; with ``corot`` also the corotational model's (4x4, 3 drives)."""
     rng = np.random.default_rng(0)
     f4, w4 = _times("4x4", repeats, rng)
     f8, w8 = _times("8x8", max(5, repeats // 3), rng)
@@ -47,6 +56,10 @@ def main(json_out: bool = False, repeats: int = 15) -> int:
         "ratio_8x8_over_4x4": w8 / w4,
         "ratio_8x8_over_4x4_flat": f8 / f4,
     }
+    if corot:
+        f4c, w4c = _times("4x4", 3, rng, corot=True)
+        out.update({"settle_warm_4x4_corot_s": w4c, "settle_flat_4x4_corot_s": f4c,
+                    "corot_over_superelement_warm_4x4": w4c / w4})
     emit_figures(out, json_out)
     return 0
 

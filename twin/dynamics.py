@@ -19,6 +19,7 @@ damping), each step solved by Newton on the nonlinear elastic force; time in ms.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg as la
@@ -27,7 +28,9 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from control.errors import ConfigError, DeviceError
-from twin.statics.solver import Assembler, Reduced, element_loads, solve_static
+from twin.statics import corot_solver, solver
+from twin.statics.corot_solver import CorotModel
+from twin.statics.solver import Reduced
 
 F64 = NDArray[np.float64]
 
@@ -61,14 +64,14 @@ class Response:
     settle5_ms: float
 
 
-def first_frequency_hz(red: Reduced, k0: sp.spmatrix) -> float:
+def first_frequency_hz(red: Reduced | CorotModel, k0: sp.spmatrix) -> float:
     """Lowest natural frequency (Hz) of the tangent ``k0`` (mN/mm) with the condensed mass (mg)."""
     w2 = la.eigh(k0.toarray(), red.mass.toarray(), eigvals_only=True, subset_by_index=[0, 0])[0]
     return float(np.sqrt(max(w2, 0.0)) / (2 * np.pi) * 1e3)  # rad/ms -> Hz
 
 
 def step_response(
-    red: Reduced,
+    red: Reduced | CorotModel,
     current_from_ma: F64,
     current_to_ma: F64,
     duration_ms: float = 150.0,
@@ -79,6 +82,8 @@ def step_response(
     """Response to a step of beam currents (mA) from the equilibrium under ``current_from_ma``."""
     if not (duration_ms > 0 and dt_ms > 0 and dt_ms <= duration_ms):
         raise ConfigError(f"response: need 0 < dt_ms <= duration_ms, got dt {dt_ms}, duration {duration_ms}")
+    ops: Any = corot_solver if isinstance(red, CorotModel) else solver  # the model's own energy
+    solve_static, Assembler, element_loads = ops.solve_static, ops.Assembler, ops.element_loads
     q0 = solve_static(red, current_from_ma, tol_mm=tol_mm).q
     q_end = solve_static(red, current_to_ma, q0, tol_mm=tol_mm).q
     asm0 = Assembler(red, element_loads(red, np.asarray(current_from_ma, dtype=float)))

@@ -82,14 +82,14 @@ def fast_mesh(sample_name: str, volts: list[list[float]], law: ChordLaw | None =
 
 
 def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_test: int = 30,
-              seed: int = 0) -> dict[str, float]:
+              seed: int = 0, piece_mm: float | None = None) -> dict[str, float]:
     """Max and RMS error (fractions of L) of the least-squares u = C V on held-out random drives."""
     s = get_sample(sample_name)
     rng = np.random.default_rng(seed)
-    red = build_reduced(s, FieldSpec(), chord_law=law)
+    red, solve = _model(s, True, law, piece_mm)
     a = build_network(s).current_matrix
     cache = TangentCache()
-    q0 = solve_static(red, np.zeros(len(s.beams)), cache=cache).q
+    q0 = solve(red, np.zeros(len(s.beams)), cache=cache).q
     nodes = red.node_dof[:, 2]
     x: list[NDArray[np.float64]] = []
     u: list[NDArray[np.float64]] = []
@@ -98,7 +98,7 @@ def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_
         v = rng.uniform(0.0, 4.0, s.n_ports)
         v *= min(1.0, 27.5 / float(np.abs(a @ v).max()))
         try:
-            u.append(solve_static(red, a @ v, q0, cache=cache).q[nodes] - q0[nodes])
+            u.append(solve(red, a @ v, q0, cache=cache).q[nodes] - q0[nodes])
         except DeviceError:  # only with a softening chord law: its Newton can stall
             failed += 1
             continue
@@ -118,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--chord-post-ratio", type=float, default=1.0)
     p.add_argument("--piece-mm", type=float, default=corot_solver.PIECE_MM)
     p.add_argument("--no-corot", action="store_true")
+    p.add_argument("--corot-linearity", default="",
+                   help="comma-separated samples whose linearity the corotational model also measures "
+                        "(40 + 20 drives; minutes)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
     law = ChordLaw(args.chord_eps, args.chord_post_ratio)
@@ -142,6 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         for row, c in zip(out["mesh"], fast_mesh(mesh["sample"], vs, piece_mm=args.piece_mm), strict=True):
             row[f"corot_{args.piece_mm:g}mm_mm"] = c.tolist()
     out["linearity"] = {name: linearity(name, law) for name in ("4x4", "2x2-nonlinear")}
+    for name in filter(None, args.corot_linearity.split(",")):
+        out["linearity"][f"{name} corot"] = linearity(name, n_fit=40, n_test=20, piece_mm=args.piece_mm)
     if args.json:
         print(json.dumps(out, indent=1))
         return 0

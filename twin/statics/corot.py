@@ -26,6 +26,7 @@ reference, so the state is a plain vector and a flat start is ``q = 0``.
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import jax
@@ -34,6 +35,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 jax.config.update("jax_enable_x64", True)
+# compiled kernels are kept between runs (a first compile of a new model shape takes seconds)
+jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.expanduser("~"), ".cache", "metatwin", "jax"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 _EPS3 = np.zeros((3, 3, 3))
 for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
