@@ -62,7 +62,15 @@ def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
     p = scn.perturbation
     pert = Perturbation(mass_mg=p.mass_mg, mass_beam=p.mass_beam, mass_at=p.mass_at, cut=p.cut) \
         if perturbed else Perturbation()
-    return open_twin(sample, field=field, perturbation=pert, camera=_camera(scn, sample), seed=scn.seed)
+    return open_twin(sample, field=field, perturbation=pert, camera=_camera(scn, sample), seed=scn.seed,
+                     sim=_sim(scn))
+
+
+def _sim(scn: Scenario) -> Any:
+    from twin.backend import SimSpec
+    from twin.overrides import apply_overrides
+
+    return apply_overrides(SimSpec(), {k: str(v) for k, v in scn.sim}, source=f"{scn.path} [sim]")
 
 
 def check_backend(scn: Scenario, backend: str, rig_address: str = "") -> None:

@@ -19,6 +19,7 @@ line naming the file, the key, the bad value and what is allowed. The layout::
     [broyden]      max_evaluations, stop_fraction, trust_v, min_trust_v, min_step_v
     [camera]       overrides of twin.cameras.CameraSpec (passed through, checked by the twin)
     [hil]          keyword options of rig.hil.open_hil
+    [sim]          overrides of twin.backend.SimSpec, e.g. model = "corot" (checked by the twin)
 """
 
 from __future__ import annotations
@@ -105,7 +106,7 @@ class LimitsConfig:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A checked experiment. ``camera``/``hil`` are pass-through option tables."""
+    """A checked experiment. ``camera``/``hil``/``sim`` are pass-through option tables."""
 
     path: str
     name: str
@@ -123,12 +124,14 @@ class Scenario:
     broyden: BroydenConfig
     camera: tuple[tuple[str, Any], ...] = ()
     hil: tuple[tuple[str, Any], ...] = ()
+    sim: tuple[tuple[str, Any], ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved scenario (every default filled in), JSON-ready."""
         out = dataclasses.asdict(self)
         out["camera"] = dict(self.camera)
         out["hil"] = dict(self.hil)
+        out["sim"] = dict(self.sim)
         return out
 
     @property
@@ -143,7 +146,7 @@ SECTIONS: dict[str, type] = {
     "model": ModelConfig, "measurement": MeasurementConfig, "limits": LimitsConfig,
     "experiment": ExperimentConfig, "broyden": BroydenConfig,
 }
-PASS_THROUGH = ("camera", "hil")
+PASS_THROUGH = ("camera", "hil", "sim")
 
 
 def load_scenario(path: str | Path, overrides: dict[str, str] | None = None) -> Scenario:
@@ -211,5 +214,5 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     return Scenario(
         str(path), top.name or path.stem, top.description, top.sample, top.seed, top.controllers,
         sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
-        passthrough["camera"], passthrough["hil"],
+        passthrough["camera"], passthrough["hil"], passthrough["sim"],
     )

@@ -97,3 +97,15 @@ def test_rig_backend_without_address_is_refused_before_anything_is_written(capsy
     assert main(["run", str(BASE), "--backend", "rig", "--out", str(out)]) == 2
     assert "--rig HOST:PORT" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_sim_table_selects_the_twin_model_and_bad_sim_keys_name_the_file(tmp_path):
+    from control.plants import _sim
+
+    scn = load_scenario(BASE, {"sim.model": "corot", "sim.piece_mm": "1.5"})
+    sim = _sim(scn)
+    assert (sim.model, sim.piece_mm) == ("corot", 1.5)
+    assert scn.to_dict()["sim"] == {"model": "corot", "piece_mm": 1.5}
+    bad = load_scenario(BASE, {"sim.bogus": "1"})
+    with pytest.raises(ConfigError, match=r"4x4_baseline.toml \[sim\]: unknown key 'bogus'"):
+        _sim(bad)

@@ -112,5 +112,5 @@ def test_twin_backend_runs_the_corotational_model_and_renders_it():
         assert dz[0] > 0.5 and dz[3] < -0.5  # the W0-E1 drive lifts n0_0, lowers n1_1
         frame = twin.capture()
         assert frame.left.shape == frame.right.shape and frame.left.std() > 1.0
-    with pytest.raises(ConfigError, match="sim.model"):
+    with pytest.raises(ConfigError, match=r"sim\.model"):
         open_twin(s, sim=SimSpec(model="bogus"))

@@ -84,7 +84,7 @@ class TwinBackend:
     def __post_init__(self) -> None:
         p = self.perturbation
         self.network = build_network(self.sample, cut=p.cut)
-        common = {"cut": p.cut, "point_masses": p.point_masses, "node_joint": self.sim.node_joint,
+        common: dict[str, Any] = {"cut": p.cut, "point_masses": p.point_masses, "node_joint": self.sim.node_joint,
                   "ds_mm": self.sim.ds_mm, "gravity": self.sim.gravity}
         if self.sim.model == "corot":
             self.reduced: Any = corot_solver.build_corot(self.sample, self.field_spec, piece_mm=self.sim.piece_mm,

@@ -112,6 +112,28 @@ def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_
             "max_abs_u_over_l": float(np.abs(ua).max() / s.sample.length_mm), "unsettled_drives": failed}
 
 
+def path_spread(sample_name: str, volts: list[float], n_paths: int = 6, seed: int = 0,
+                piece_mm: float = corot_solver.PIECE_MM) -> dict[str, float]:
+    """Largest spread (mm, and fraction of the largest node displacement) of the corotational
+    model's node heights under ``volts`` reached from the 0 V state directly and via ``n_paths``
+    random drives (warm starts): zero for a model with one equilibrium."""
+    s = get_sample(sample_name)
+    red, solve = _model(s, True, None, piece_mm)
+    a = build_network(s).current_matrix
+    rng = np.random.default_rng(seed)
+    q0 = solve(red, np.zeros(len(s.beams))).q
+    nodes = red.node_dof[:, 2]
+    target = a @ np.asarray(volts, dtype=float)
+    ends = [solve(red, target, q0).q[nodes]]
+    for _ in range(n_paths):
+        v = rng.uniform(0.0, 4.0, s.n_ports)
+        v *= min(1.0, 27.5 / float(np.abs(a @ v).max()))
+        ends.append(solve(red, target, solve(red, a @ v, q0).q).q[nodes])
+    z = np.array(ends) - q0[nodes]
+    spread = float((z.max(axis=0) - z.min(axis=0)).max())
+    return {"spread_mm": spread, "spread_over_max_u": spread / float(np.abs(z).max())}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.fidelity", description=__doc__.split("\n")[0])
     p.add_argument("--chord-eps", type=float, default=float("inf"))
@@ -144,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
                 row[f"corot_{p:g}mm_mm"] = beams[p][row["current_ma"]]
         for row, c in zip(out["mesh"], fast_mesh(mesh["sample"], vs, piece_mm=args.piece_mm), strict=True):
             row[f"corot_{args.piece_mm:g}mm_mm"] = c.tolist()
+        out["corot_path_spread_2x2_3V"] = path_spread(mesh["sample"], vs[1], piece_mm=args.piece_mm)
     out["linearity"] = {name: linearity(name, law) for name in ("4x4", "2x2-nonlinear")}
     for name in filter(None, args.corot_linearity.split(",")):
         out["linearity"][f"{name} corot"] = linearity(name, n_fit=40, n_test=20, piece_mm=args.piece_mm)
@@ -159,6 +182,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"2x2 {row['volts']}: fine {np.round(row['fine_mm'], 3)}  fast {np.round(row['fast_mm'], 3)}"
               f"  fast without gravity {np.round(row['fast_no_gravity_mm'], 3)}"
               + "".join(f"  {k} {np.round(v, 3)}" for k, v in row.items() if k.startswith("corot")))
+    if "corot_path_spread_2x2_3V" in out:
+        ps = out["corot_path_spread_2x2_3V"]
+        print(f"corot 2x2 at {vs[1]}: node heights reached along 7 load paths spread by {ps['spread_mm']:.4f} mm"
+              f" ({100 * ps['spread_over_max_u']:.1f}% of the largest)")
     for name, lin in out["linearity"].items():
         print(f"linearity {name}: max |e| {100 * lin['max_abs_error']:.2f}% L, RMS {100 * lin['rms_error']:.2f}% L"
               f" (largest |u| {100 * lin['max_abs_u_over_l']:.1f}% L; {lin['unsettled_drives']} drives did not settle)")

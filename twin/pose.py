@@ -45,7 +45,7 @@ def _spans(red: Reduced | CorotModel) -> list[tuple[int, int, int]]:
     """(beam, first, last fine vertex) of every half-segment or piece, in the stacked order."""
     if isinstance(red, CorotModel):
         return [(pc.beam, pc.first, pc.last) for pc in red.pieces.pieces]
-    out = []
+    out: list[tuple[int, int, int]] = []
     for h in red.halves:
         n = len(h.points) - 1
         first = 0 if not out or out[-1][0] != h.beam else out[-1][2]

@@ -120,7 +120,8 @@ class Assembler:
 
     def gradient(self, qg: NDArray[np.float64]) -> NDArray[np.float64]:
         grad_e = corot.gradients(self.gather(qg), self.data)
-        return np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=self.red.n_dof)
+        return np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=self.red.n_dof).astype(
+            np.float64)
 
     def terms(self, qg: NDArray[np.float64], exact: bool = True) -> tuple[float, NDArray[np.float64], sp.csc_matrix]:
         """Energy, gradient (n_dof,) and exact Hessian (n_dof, n_dof) at ``qg`` (``exact`` is kept
@@ -226,7 +227,7 @@ def solve_static(
                 break
             alpha *= 0.5
         q = q + alpha * dq
-        step = float(np.abs(alpha * dq[nodes]).max()) if nodes.size else 0.0
+        step = float(np.abs(dq[nodes]).max()) if nodes.size else 0.0  # the full Newton step, not alpha dq
         steps.append(step)
         if _converged(steps, tol_mm):
             return StaticResult(q, n_plain + it, step, res)
