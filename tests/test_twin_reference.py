@@ -118,3 +118,13 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_me
     for case, f in zip(data["cases"], fast, strict=True):
         fine = np.array(case["node_dz_mm"])
         assert np.abs(f - fine).max() <= 0.05 * np.abs(fine).max(), case["volts"]
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.7% apart along different load "
+                                       "paths at 3 V (README)")
+def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
+    from twin.fidelity import path_spread
+
+    data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
+    assert path_spread(data["sample"], data["cases"][1]["volts"])["spread_over_max_u"] < 0.01
