@@ -7,7 +7,9 @@ of plane under load, the mechanism that makes a real serpentine much softer at l
 than any small-rotation model. Loads are potentials (gravity; Lorentz forces that follow the wire),
 so the equilibrium is a stationary point of one total energy, found by Newton's method with the
 exact Hessian (shifted towards positive definite where it is not): it does not depend on a time
-step, and a flat or a warm start reach the same answer.
+step. On one beam a flat start and a warm start along a load path agree within 0.01%; on the 2x2
+mesh different load paths can settle up to 1.7% apart (nearby equilibria of the legs'
+out-of-plane states; README).
 
 Node crossings: rows and columns are continuous through a node; at the crossing they share the
 position (``pin``, as the MuJoCo reference ties them with connect constraints) or position and
@@ -28,6 +30,7 @@ from twin.actuation.field import FieldSpec
 from twin.samples import Sample
 from twin.statics import corot
 from twin.statics.pieces import Pieces, build_pieces
+from twin.statics.solver import Assembler as SuperelementAssembler
 from twin.statics.solver import (
     DofNumbering,
     StaticResult,
@@ -97,23 +100,13 @@ def element_loads(red: CorotModel, beam_current_ma: NDArray[np.float64]) -> dict
     return red.pieces.data(np.asarray(beam_current_ma, dtype=float))
 
 
-class Assembler:
+class Assembler(SuperelementAssembler):
     """Total potential energy (mN mm), gradient and sparse Hessian of the whole model for fixed
-    beam currents (``data`` from :func:`element_loads`)."""
+    beam currents (``data`` from :func:`element_loads`); dof gathering as for the superelements."""
 
     def __init__(self, red: CorotModel, data: dict[str, NDArray[np.float64]]):
-        self.red, self.data = red, data
-        idx = red.dof
-        self._ok = idx >= 0
-        rows = np.repeat(idx[:, :, None], 12, axis=2)
-        cols = np.repeat(idx[:, None, :], 12, axis=1)
-        self._okm = (rows >= 0) & (cols >= 0)
-        self._rc = (rows[self._okm], cols[self._okm])
-
-    def gather(self, qg: NDArray[np.float64]) -> NDArray[np.float64]:
-        out = np.zeros(self.red.dof.shape)
-        out[self._ok] = qg[self.red.dof[self._ok]]
-        return out
+        super().__init__(red, data)  # type: ignore[arg-type]
+        self.data = data
 
     def energy(self, qg: NDArray[np.float64]) -> float:
         return float(corot.energies(self.gather(qg), self.data).sum())
