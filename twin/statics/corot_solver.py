@@ -215,12 +215,20 @@ def solve_static(
             dq = _shifted_direction(hmat, grad, cache)
         alpha = 1.0
         slope = float(grad @ dq)
-        for _ in range(40 if float(np.abs(dq).max()) > 1e-4 else 0):  # full steps close to the answer
+        step = float(np.abs(dq[nodes]).max()) if nodes.size else 0.0  # the full Newton step, not alpha dq
+        # line search only where the energy can resolve the step (its round-off floor is ~1e-14
+        # mN mm); close to the answer, full steps
+        searched = float(np.abs(dq).max()) > 1e-4 and -slope > 1e-11
+        for _ in range(40 if searched else 0):
             if asm.energy(q + alpha * dq) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
                 break
             alpha *= 0.5
+        if searched and alpha < 1e-3 and step < 1e-2:
+            # stalled next to the answer (the step turns stiff pieces): full Newton steps from here
+            plain = _plain_newton(asm, q, nodes, tol_mm, 12, cache)
+            if plain is not None:
+                return StaticResult(plain[0], n_plain + it + plain[1], plain[2], plain[3])
         q = q + alpha * dq
-        step = float(np.abs(dq[nodes]).max()) if nodes.size else 0.0  # the full Newton step, not alpha dq
         steps.append(step)
         if _converged(steps, tol_mm):
             return StaticResult(q, n_plain + it, step, res)
