@@ -29,9 +29,8 @@ from twin.models.scene import add_scene
 from twin.perturb import Perturbation
 from twin.pose import RodPoser
 from twin.samples import Sample
-from twin.statics import corot_solver
 from twin.statics.chord import ChordLaw
-from twin.statics.corot_solver import PIECE_MM
+from twin.statics.pieces import PIECE_MM
 from twin.statics.solver import TangentCache, build_reduced, solve_static
 
 
@@ -87,6 +86,8 @@ class TwinBackend:
         common: dict[str, Any] = {"cut": p.cut, "point_masses": p.point_masses, "node_joint": self.sim.node_joint,
                   "ds_mm": self.sim.ds_mm, "gravity": self.sim.gravity}
         if self.sim.model == "corot":
+            from twin.statics import corot_solver  # JAX, only for this model
+
             self.reduced: Any = corot_solver.build_corot(self.sample, self.field_spec, piece_mm=self.sim.piece_mm,
                                                          **common)
             self._solve: Any = corot_solver.solve_static

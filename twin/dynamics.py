@@ -19,7 +19,7 @@ damping), each step solved by Newton on the nonlinear elastic force; time in ms.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.linalg as la
@@ -28,9 +28,11 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from control.errors import ConfigError, DeviceError
-from twin.statics import corot_solver, solver
-from twin.statics.corot_solver import CorotModel
+from twin.statics import solver
 from twin.statics.solver import Reduced
+
+if TYPE_CHECKING:
+    from twin.statics.corot_solver import CorotModel
 
 F64 = NDArray[np.float64]
 
@@ -82,7 +84,12 @@ def step_response(
     """Response to a step of beam currents (mA) from the equilibrium under ``current_from_ma``."""
     if not (duration_ms > 0 and dt_ms > 0 and dt_ms <= duration_ms):
         raise ConfigError(f"response: need 0 < dt_ms <= duration_ms, got dt {dt_ms}, duration {duration_ms}")
-    ops: Any = corot_solver if isinstance(red, CorotModel) else solver  # the model's own energy
+    if hasattr(red, "pieces"):  # a CorotModel: its own energy (JAX)
+        from twin.statics import corot_solver
+
+        ops: Any = corot_solver
+    else:
+        ops = solver
     solve_static, Assembler, element_loads = ops.solve_static, ops.Assembler, ops.element_loads
     q0 = solve_static(red, current_from_ma, tol_mm=tol_mm).q
     q_end = solve_static(red, current_to_ma, q0, tol_mm=tol_mm).q

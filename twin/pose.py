@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
 from twin.models.device import DeviceLayout
-from twin.statics.corot import frames
-from twin.statics.corot_solver import CorotModel
 from twin.statics.solver import Reduced
+
+if TYPE_CHECKING:
+    from twin.statics.corot_solver import CorotModel
 
 
 def half_displacements(red: Reduced, q: NDArray[np.float64], beam_current_ma: NDArray[np.float64]) -> list[
@@ -29,6 +32,8 @@ def piece_displacements(red: CorotModel, q: NDArray[np.float64], beam_current_ma
     """Per corotational piece, (n+1, 3) translations of its fine vertices: the corotated linear
     recovery ``x_j = x_a + R_e (P_j + T_j d + u_j)``, ``u_j`` the interior deflection under the
     piece's own loads with its ends held."""
+    from twin.statics.corot import frames  # JAX, only for this model
+
     pcs = red.pieces
     qe = np.where(red.dof >= 0, q[np.maximum(red.dof, 0)], 0.0)
     rot, d = frames(qe, pcs.const["chord"])
@@ -43,7 +48,7 @@ def piece_displacements(red: CorotModel, q: NDArray[np.float64], beam_current_ma
 
 def _spans(red: Reduced | CorotModel) -> list[tuple[int, int, int]]:
     """(beam, first, last fine vertex) of every half-segment or piece, in the stacked order."""
-    if isinstance(red, CorotModel):
+    if not isinstance(red, Reduced):  # a CorotModel (its module needs JAX: not imported here)
         return [(pc.beam, pc.first, pc.last) for pc in red.pieces.pieces]
     out: list[tuple[int, int, int]] = []
     for h in red.halves:
@@ -77,7 +82,7 @@ class RodPoser:
     def rod_displacements(self, q: NDArray[np.float64], beam_current_ma: NDArray[np.float64]) -> list[
             NDArray[np.float64]]:
         """Per rod, (n+1, 3) vertex translations interpolated from the model's fine points."""
-        if isinstance(self.red, CorotModel):
+        if not isinstance(self.red, Reduced):
             parts = piece_displacements(self.red, q, beam_current_ma)
         else:
             parts = half_displacements(self.red, q, beam_current_ma)

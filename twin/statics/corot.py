@@ -34,15 +34,14 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import NDArray
 
+from twin.statics.pieces import LEVI_CIVITA
+
 jax.config.update("jax_enable_x64", True)
 # compiled kernels are kept between runs (a first compile of a new model shape takes seconds)
 jax.config.update("jax_compilation_cache_dir", os.path.join(os.path.expanduser("~"), ".cache", "metatwin", "jax"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
-_EPS3 = np.zeros((3, 3, 3))
-for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
-    _EPS3[_i, _j, _k], _EPS3[_i, _k, _j] = 1.0, -1.0
-EPS = jnp.asarray(_EPS3)
+EPS = jnp.asarray(LEVI_CIVITA)
 
 #: the per-piece arrays the energy reads, in this order (see ``twin.statics.pieces.Pieces``)
 FIELDS = ("k", "chord", "f_tot", "f_p", "f_t", "b", "w0", "q2", "h1", "h1p")

@@ -29,7 +29,7 @@ from control.errors import ConfigError, DeviceError
 from twin.actuation.field import FieldSpec
 from twin.samples import Sample
 from twin.statics import corot
-from twin.statics.pieces import Pieces, build_pieces
+from twin.statics.pieces import PIECE_MM, Pieces, build_pieces
 from twin.statics.solver import Assembler as SuperelementAssembler
 from twin.statics.solver import (
     DofNumbering,
@@ -52,10 +52,6 @@ class CorotModel:
     node_dof: NDArray[np.int64]  # (K, 3) translation dofs of the nodes
     beam_of: NDArray[np.int64] = field(repr=False)  # (H,)
     mass: sp.csr_matrix = field(repr=False)
-
-
-#: default target arc length of one corotational piece (mm); see the README's convergence table
-PIECE_MM = 0.7
 
 
 def build_corot(

@@ -20,7 +20,6 @@ from numpy.typing import NDArray
 from twin.actuation.field import FieldSpec, field_at
 from twin.actuation.lorentz import MA_MM_T_TO_MN, edge_forces_mn, vertex_forces_mn
 from twin.samples import Sample
-from twin.statics.corot import _EPS3
 from twin.statics.superelement import (
     GRAVITY_MM_MS2,
     Condensed,
@@ -31,6 +30,14 @@ from twin.statics.superelement import (
 )
 
 F64 = NDArray[np.float64]
+
+#: default target arc length of one corotational piece (mm); see the README's convergence table
+PIECE_MM = 0.7
+
+#: the Levi-Civita symbol eps_ijk
+LEVI_CIVITA = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    LEVI_CIVITA[_i, _j, _k], LEVI_CIVITA[_i, _k, _j] = 1.0, -1.0
 
 
 @dataclass(frozen=True)
@@ -107,7 +114,7 @@ def build_pieces(
     sample: Sample,
     field_spec: FieldSpec,
     ds_mm: float = 0.05,
-    piece_mm: float = 1.0,
+    piece_mm: float = PIECE_MM,
     point_masses: tuple[tuple[int, float, float], ...] = (),
     gravity: bool = True,
 ) -> Pieces:
@@ -166,7 +173,7 @@ def _stack(pieces: tuple[Piece, ...], seg_pts: tuple[F64, ...]) -> Pieces:
         const["w0"].append(np.einsum("jk,jl->kl", rel[:-1], rel[1:]))
         const["h1"].append(np.einsum("jmc,jl->mlc", t[:-1], rel[1:]))
         const["h1p"].append(np.einsum("jk,jmc->kmc", rel[:-1], t[1:]))
-        const["q2"].append(np.einsum("rkl,jka,jlb->rab", _EPS3, t[:-1], t[1:]))
+        const["q2"].append(np.einsum("rkl,jka,jlb->rab", LEVI_CIVITA, t[:-1], t[1:]))
         for dst, f, b in ((per, pc.f_ma, pc.b_ma), (fix, pc.f_c, np.zeros(3))):
             for key, val in _load_tensors(f, rel, t).items():
                 dst[key].append(val)
