@@ -140,10 +140,18 @@ def _shifted_direction(hmat: sp.csc_matrix, grad: NDArray[np.float64], cache: Ta
     raise DeviceError("static solve: no descent direction (Hessian singular at every shift)")
 
 
+#: a Newton update (mm) below which a solve that stops shrinking its updates counts as settled:
+#: 0.1 um, a tenth of the stereo measurement's resolution (the energy's round-off floor, or a
+#: nearly singular Hessian next to a neighbouring equilibrium, can stall Newton just above tol_mm)
+STALL_MM = 1e-4
+
+
 def _converged(steps: list[float], tol_mm: float) -> bool:
-    """Newton update below ``tol_mm``, or below 10 ``tol_mm`` and no longer shrinking (round-off)."""
+    """Newton update below ``tol_mm``, or below ``max(10 tol_mm, STALL_MM)`` for the last four
+    updates and no longer shrinking."""
+    floor = max(10 * tol_mm, STALL_MM)
     return steps[-1] < tol_mm or (
-        len(steps) > 4 and max(steps[-4:]) < 10 * tol_mm and steps[-1] >= min(steps[-4:-1]))
+        len(steps) > 4 and max(steps[-4:]) < floor and steps[-1] >= min(steps[-4:-1]))
 
 
 def _plain_newton(asm: Assembler, q: NDArray[np.float64], nodes: NDArray[np.int64], tol_mm: float,
@@ -177,8 +185,8 @@ def solve_static(
     """Equilibrium under the given beam currents (mA, ``sample.beams`` order).
 
     Stops when the largest Newton update of any node translation is below ``tol_mm`` (default
-    0.1 nm: far below the cameras' resolution, and the same from any start), or below 10 ``tol_mm``
-    when three more updates no longer shrink it (the round-off floor of a large deflection).
+    0.1 nm), or below ``max(10 tol_mm, STALL_MM)`` (0.1 um) for four updates that no longer shrink
+    (the round-off floor, or a nearly singular Hessian next to a neighbouring equilibrium).
 
     From a warm start ``q0`` (an equilibrium under nearby currents) the solve first takes full
     Newton steps, which converge in a few iterations; an energy line search would reject them,
