@@ -43,8 +43,8 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 EPS = jnp.asarray(LEVI_CIVITA)
 
-#: the per-piece arrays the energy reads, in this order (see ``twin.statics.pieces.Pieces``)
-FIELDS = ("k", "chord", "f_tot", "f_p", "f_t", "b", "w0", "q2", "h1", "h1p")
+#: the per-piece arrays the energy reads: ``twin.statics.pieces.Pieces.data`` makes them
+#: (k, chord, w0, q2, h1, h1p fixed; f_tot, f_p, f_t, b scaled by the beam current, plus gravity)
 
 
 def _quat_from_rotvec(phi: Any) -> Any:
@@ -149,7 +149,6 @@ def _piece_terms(qe: Any, p: dict[str, Any]) -> tuple[Any, Any, Any]:
 _energy_all = jax.jit(jax.vmap(piece_energy))
 _terms_all = jax.jit(jax.vmap(_piece_terms))
 _grad_all = jax.jit(jax.vmap(jax.grad(piece_energy)))
-_hess_all = jax.jit(jax.vmap(jax.hessian(piece_energy)))
 _frames_all = jax.jit(local_frames)
 
 
@@ -167,10 +166,6 @@ def terms(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> tupl
     """Energies (H,), gradients (H, 12) and Hessians (H, 12, 12) of all pieces."""
     e, g, h = _terms_all(qe, data)
     return np.asarray(e), np.asarray(g), np.asarray(h)
-
-
-def hessians(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> NDArray[np.float64]:
-    return np.asarray(_hess_all(qe, data))
 
 
 def frames(qe: NDArray[np.float64], chord: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
