@@ -146,12 +146,19 @@ def _shifted_direction(hmat: sp.csc_matrix, grad: NDArray[np.float64], cache: Ta
 STALL_MM = 1e-4
 
 
+#: a Newton update (mm) that ten iterations have not halved counts as settled too: 1 um, the
+#: stereo measurement's resolution (a rare stall next to a neighbouring equilibrium)
+STALL_LOOSE_MM = 1e-3
+
+
 def _converged(steps: list[float], tol_mm: float) -> bool:
-    """Newton update below ``tol_mm``, or below ``max(10 tol_mm, STALL_MM)`` for the last four
-    updates and no longer shrinking."""
+    """Newton update below ``tol_mm``; or below ``max(10 tol_mm, STALL_MM)`` for the last four
+    updates and no longer shrinking; or below ``STALL_LOOSE_MM`` for ten updates that did not halve
+    the ten before."""
     floor = max(10 * tol_mm, STALL_MM)
-    return steps[-1] < tol_mm or (
-        len(steps) > 4 and max(steps[-4:]) < floor and steps[-1] >= min(steps[-4:-1]))
+    if steps[-1] < tol_mm or (len(steps) > 4 and max(steps[-4:]) < floor and steps[-1] >= min(steps[-4:-1])):
+        return True
+    return len(steps) >= 20 and max(steps[-10:]) < STALL_LOOSE_MM and min(steps[-10:]) > 0.5 * min(steps[-20:-10])
 
 
 def _plain_newton(asm: Assembler, q: NDArray[np.float64], nodes: NDArray[np.int64], tol_mm: float,
@@ -186,7 +193,9 @@ def solve_static(
 
     Stops when the largest Newton update of any node translation is below ``tol_mm`` (default
     0.1 nm), or below ``max(10 tol_mm, STALL_MM)`` (0.1 um) for four updates that no longer shrink
-    (the round-off floor, or a nearly singular Hessian next to a neighbouring equilibrium).
+    (the round-off floor, or a nearly singular Hessian next to a neighbouring equilibrium), or below
+    ``STALL_LOOSE_MM`` (1 um) for ten updates that made no progress; ``step_mm`` of the result says
+    which.
 
     From a warm start ``q0`` (an equilibrium under nearby currents) the solve first takes full
     Newton steps, which converge in a few iterations; an energy line search would reject them,
