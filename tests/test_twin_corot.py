@@ -114,3 +114,13 @@ def test_twin_backend_runs_the_corotational_model_and_renders_it():
         assert frame.left.shape == frame.right.shape and frame.left.std() > 1.0
     with pytest.raises(ConfigError, match=r"sim\.model"):
         open_twin(s, sim=SimSpec(model="bogus"))
+
+
+def test_time_response_refuses_the_corotational_model_with_a_clear_error():
+    from control.errors import ConfigError
+    from twin.dynamics import step_response
+
+    red = build_corot(get_sample("2x2-nonlinear"), FieldSpec(), piece_mm=2.0)
+    zero = np.zeros(len(red.sample.beams))
+    with pytest.raises(ConfigError, match="superelement"):
+        step_response(red, zero, zero + 1.0)

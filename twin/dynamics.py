@@ -19,7 +19,7 @@ damping), each step solved by Newton on the nonlinear elastic force; time in ms.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg as la
@@ -84,13 +84,12 @@ def step_response(
     """Response to a step of beam currents (mA) from the equilibrium under ``current_from_ma``."""
     if not (duration_ms > 0 and dt_ms > 0 and dt_ms <= duration_ms):
         raise ConfigError(f"response: need 0 < dt_ms <= duration_ms, got dt {dt_ms}, duration {duration_ms}")
-    if hasattr(red, "pieces"):  # a CorotModel: its own energy (JAX)
-        from twin.statics import corot_solver
-
-        ops: Any = corot_solver
-    else:
-        ops = solver
-    solve_static, Assembler, element_loads = ops.solve_static, ops.Assembler, ops.element_loads
+    if not isinstance(red, Reduced):
+        # the corotational model's Newmark steps do not converge with this plain Newton (its energy
+        # is far from quadratic beyond ~0.05 mm): not offered rather than wrong
+        raise ConfigError("response: the time response needs sim.model=superelement (the corotational "
+                          "model has statics only)")
+    solve_static, Assembler, element_loads = solver.solve_static, solver.Assembler, solver.element_loads
     q0 = solve_static(red, current_from_ma, tol_mm=tol_mm).q
     q_end = solve_static(red, current_to_ma, q0, tol_mm=tol_mm).q
     asm0 = Assembler(red, element_loads(red, np.asarray(current_from_ma, dtype=float)))

@@ -86,7 +86,7 @@ def split_indices(n_edges: int, arc_mm: float, piece_mm: float) -> NDArray[np.in
 
 
 def condense_piece(cond: Condensed, pts: F64, f_ma: F64, f_c: F64, vm: F64, b_ma: F64, beam: int,
-           first: int) -> Piece:
+                   first: int, gyration_mm2: float = 0.0) -> Piece:
     """One piece from its condensed chain, vertex forces (per mA and fixed), vertex masses (mg)."""
     from scipy.linalg import lu_solve
 
@@ -105,8 +105,13 @@ def condense_piece(cond: Condensed, pts: F64, f_ma: F64, f_c: F64, vm: F64, b_ma
         ui = lu_solve(cond.k_ii_lu, fi.reshape(6 * (n - 1), 2)).reshape(n - 1, 6, 2)
         u_ma[1:n] = ui[:, 0:3, 0]
         u_c[1:n] = ui[:, 0:3, 1]
-    # Guyan mass from lumped vertex masses (translations)
+    # Guyan mass from lumped vertex masses (translations), plus the ribbon's rotary inertia lumped
+    # on the end rotations (half the piece's mass each, radius of gyration^2 ``gyration_mm2``):
+    # without it a short straight piece has no inertia for a twist about its own axis
     mass = np.einsum("j,jka,jkb->ab", vm, t, t)
+    half = 0.5 * float(vm.sum()) * gyration_mm2
+    mass[3:6, 3:6] += half * np.eye(3)
+    mass[9:12, 9:12] += half * np.eye(3)
     return Piece(beam, first, first + n, cond.k, pts, t, u_ma, u_c, f_ma, f_c, b_ma, mass)
 
 
@@ -152,7 +157,8 @@ def build_pieces(
             if gravity:
                 f_c[:, 2] = -vm * GRAVITY_MM_MS2
             b_ma = MA_MM_T_TO_MN * (seg[:, None] * b_edge[i0:i1]).sum(axis=0) / seg.sum()
-            pieces.append(condense_piece(condensed_chain(sec, pp), pp, f_ma, f_c, vm, b_ma, bi, int(i0)))
+            pieces.append(condense_piece(condensed_chain(sec, pp), pp, f_ma, f_c, vm, b_ma, bi, int(i0),
+                                         (sec.width_mm**2 + sec.thickness_mm**2) / 12.0))
     return _stack(tuple(pieces), tuple(seg_pts))
 
 
