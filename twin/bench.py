@@ -13,16 +13,20 @@ from control.figures import emit_figures
 from twin.actuation.field import FieldSpec
 from twin.actuation.network import build_network
 from twin.samples import get_sample
-from twin.statics import corot_solver
 from twin.statics.solver import TangentCache, build_reduced
 from twin.statics.solver import solve_static as superelement_solve
 
 
 def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = False) -> tuple[float, float]:
     sample = get_sample(name)
-    red: Any = corot_solver.build_corot(sample, FieldSpec()) if corot else build_reduced(sample, FieldSpec())
-    solve_static: Any = corot_solver.solve_static if corot else superelement_solve
-    if corot:  # compile the JAX kernels for this model's shapes before timing
+    red: Any
+    solve_static: Any
+    if not corot:
+        red, solve_static = build_reduced(sample, FieldSpec()), superelement_solve
+    else:  # JAX, imported only here; its kernels are compiled for this model's shapes before timing
+        from twin.statics import corot_solver
+
+        red, solve_static = corot_solver.build_corot(sample, FieldSpec()), corot_solver.solve_static
         asm = corot_solver.Assembler(red, corot_solver.element_loads(red, np.zeros(len(sample.beams))))
         asm.terms(np.zeros(red.n_dof))
         asm.energy(np.zeros(red.n_dof))

@@ -66,7 +66,7 @@ class Response:
     settle5_ms: float
 
 
-def first_frequency_hz(red: Reduced | CorotModel, k0: sp.spmatrix) -> float:
+def first_frequency_hz(red: Reduced, k0: sp.spmatrix) -> float:
     """Lowest natural frequency (Hz) of the tangent ``k0`` (mN/mm) with the condensed mass (mg)."""
     w2 = la.eigh(k0.toarray(), red.mass.toarray(), eigvals_only=True, subset_by_index=[0, 0])[0]
     return float(np.sqrt(max(w2, 0.0)) / (2 * np.pi) * 1e3)  # rad/ms -> Hz

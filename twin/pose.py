@@ -31,19 +31,16 @@ def piece_displacements(red: CorotModel, q: NDArray[np.float64], beam_current_ma
         NDArray[np.float64]]:
     """Per corotational piece, (n+1, 3) translations of its fine vertices: the corotated linear
     recovery ``x_j = x_a + R_e (P_j + T_j d + u_j)``, ``u_j`` the interior deflection under the
-    piece's own loads with its ends held."""
+    piece's own loads with its ends held (all pieces' vertices at once)."""
     from twin.statics.corot import frames  # JAX, only for this model
 
-    pcs = red.pieces
+    v = red.pieces.vertices
     qe = np.where(red.dof >= 0, q[np.maximum(red.dof, 0)], 0.0)
-    rot, d = frames(qe, pcs.const["chord"])
-    cur = np.asarray(beam_current_ma, dtype=float)
-    out = []
-    for h, pc in enumerate(pcs.pieces):
-        rel = pc.points - pc.points[0]
-        local = rel + np.einsum("jkc,c->jk", pc.t[:, :, 3:], d[h, 3:]) + cur[pc.beam] * pc.u_ma + pc.u_c
-        out.append(qe[h, 0:3] + local @ rot[h].T - rel)
-    return out
+    rot, d = frames(qe, red.pieces.const["chord"])
+    cur = np.asarray(beam_current_ma, dtype=float)[red.beam_of][v.piece]
+    local = v.rel + np.einsum("vkc,vc->vk", v.t, d[v.piece, 3:]) + cur[:, None] * v.u_ma + v.u_c
+    disp = qe[v.piece, 0:3] + np.einsum("vjk,vk->vj", rot[v.piece], local) - v.rel
+    return np.split(disp, v.starts[1:])
 
 
 def _spans(red: Reduced | CorotModel) -> list[tuple[int, int, int]]:

@@ -35,7 +35,6 @@ from twin.statics.solver import (
     DofNumbering,
     StaticResult,
     TangentCache,
-    _assemble_matrix,
     _newton_direction,
     point_mass_indices,
 )
@@ -51,7 +50,6 @@ class CorotModel:
     n_dof: int
     node_dof: NDArray[np.int64]  # (K, 3) translation dofs of the nodes
     beam_of: NDArray[np.int64] = field(repr=False)  # (H,)
-    mass: sp.csr_matrix = field(repr=False)
 
 
 def build_corot(
@@ -87,8 +85,7 @@ def build_corot(
             dofs.append(a + b)
     dof = np.array(dofs, dtype=np.int64)
     n_dof = num.count
-    mass = _assemble_matrix(dof, np.stack([pc.mass for pc in pcs.pieces]), n_dof)
-    return CorotModel(sample, pcs, dof, n_dof, np.array([node_t[n] for n in sample.node_names]), pcs.beam_of, mass)
+    return CorotModel(sample, pcs, dof, n_dof, np.array([node_t[n] for n in sample.node_names]), pcs.beam_of)
 
 
 def element_loads(red: CorotModel, beam_current_ma: NDArray[np.float64]) -> dict[str, NDArray[np.float64]]:

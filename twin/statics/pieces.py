@@ -5,7 +5,7 @@ Each segment's centre line (edge ``ds_mm``) is split into an even number of piec
 Euler-Bernoulli frame elements condensed exactly onto its two end points
 (``twin.statics.superelement.condensed_chain``); what the corotational energy (``twin.statics.corot``)
 needs of its fine vertices is precomputed here as small tensors: the load moments of the dead
-loads, the vector-area terms of the follower Lorentz load, and the Guyan mass.
+loads and the vector-area terms of the follower Lorentz load (statics only: no mass).
 """
 
 from __future__ import annotations
@@ -55,7 +55,18 @@ class Piece:
     f_ma: F64  # (n+1, 3) vertex Lorentz forces per mA (mN), field at the reference positions
     f_c: F64  # (n+1, 3) vertex gravity forces (mN)
     b_ma: F64  # (3,) mean field times 1e-3 (mN per mA mm)
-    mass: F64  # (12, 12) Guyan mass (mg)
+
+
+@dataclass(frozen=True)
+class Vertices:
+    """All pieces' fine vertices stacked (V rows), for the vectorised recovery (``twin.pose``)."""
+
+    piece: NDArray[np.int64]  # (V,) piece of each vertex
+    starts: NDArray[np.int64]  # (H,) first row of each piece
+    rel: F64  # (V, 3) reference position relative to the piece's end a
+    t: F64  # (V, 3, 9) translation per local deformation dof (th_a, u_b, th_b)
+    u_ma: F64  # (V, 3) interior deflection per mA, ends held
+    u_c: F64  # (V, 3) interior deflection under gravity, ends held
 
 
 @dataclass(frozen=True)
@@ -68,6 +79,7 @@ class Pieces:
     const: dict[str, F64] = field(repr=False)  # k, chord, w0, q2, h1, h1p
     per_ma: dict[str, F64] = field(repr=False)  # f_tot, f_p, f_t, b per mA of the piece's beam
     fixed: dict[str, F64] = field(repr=False)  # f_tot, f_p, f_t, b of gravity (b = 0)
+    vertices: Vertices = field(repr=False)
 
     def data(self, beam_current_ma: F64) -> dict[str, F64]:
         """The energy's per-piece arrays under the given beam currents (mA, ``sample.beams`` order)."""
@@ -85,9 +97,8 @@ def split_indices(n_edges: int, arc_mm: float, piece_mm: float) -> NDArray[np.in
     return np.round(np.linspace(0, n_edges, m + 1)).astype(np.int64)
 
 
-def condense_piece(cond: Condensed, pts: F64, f_ma: F64, f_c: F64, vm: F64, b_ma: F64, beam: int,
-                   first: int, gyration_mm2: float = 0.0) -> Piece:
-    """One piece from its condensed chain, vertex forces (per mA and fixed), vertex masses (mg)."""
+def condense_piece(cond: Condensed, pts: F64, f_ma: F64, f_c: F64, b_ma: F64, beam: int, first: int) -> Piece:
+    """One piece from its condensed chain and its vertex forces (per mA and fixed, mN)."""
     from scipy.linalg import lu_solve
 
     n = len(pts) - 1
@@ -105,14 +116,7 @@ def condense_piece(cond: Condensed, pts: F64, f_ma: F64, f_c: F64, vm: F64, b_ma
         ui = lu_solve(cond.k_ii_lu, fi.reshape(6 * (n - 1), 2)).reshape(n - 1, 6, 2)
         u_ma[1:n] = ui[:, 0:3, 0]
         u_c[1:n] = ui[:, 0:3, 1]
-    # Guyan mass from lumped vertex masses (translations), plus the ribbon's rotary inertia lumped
-    # on the end rotations (half the piece's mass each, radius of gyration^2 ``gyration_mm2``):
-    # without it a short straight piece has no inertia for a twist about its own axis
-    mass = np.einsum("j,jka,jkb->ab", vm, t, t)
-    half = 0.5 * float(vm.sum()) * gyration_mm2
-    mass[3:6, 3:6] += half * np.eye(3)
-    mass[9:12, 9:12] += half * np.eye(3)
-    return Piece(beam, first, first + n, cond.k, pts, t, u_ma, u_c, f_ma, f_c, b_ma, mass)
+    return Piece(beam, first, first + n, cond.k, pts, t, u_ma, u_c, f_ma, f_c, b_ma)
 
 
 def build_pieces(
@@ -157,8 +161,7 @@ def build_pieces(
             if gravity:
                 f_c[:, 2] = -vm * GRAVITY_MM_MS2
             b_ma = MA_MM_T_TO_MN * (seg[:, None] * b_edge[i0:i1]).sum(axis=0) / seg.sum()
-            pieces.append(condense_piece(condensed_chain(sec, pp), pp, f_ma, f_c, vm, b_ma, bi, int(i0),
-                                         (sec.width_mm**2 + sec.thickness_mm**2) / 12.0))
+            pieces.append(condense_piece(condensed_chain(sec, pp), pp, f_ma, f_c, b_ma, bi, int(i0)))
     return _stack(tuple(pieces), tuple(seg_pts))
 
 
@@ -185,9 +188,17 @@ def _stack(pieces: tuple[Piece, ...], seg_pts: tuple[F64, ...]) -> Pieces:
                 dst[key].append(val)
             dst["b"].append(b)
     beam_of = np.array([pc.beam for pc in pieces], dtype=np.int64)
+    sizes = [len(pc.points) for pc in pieces]
+    verts = Vertices(
+        np.repeat(np.arange(len(pieces)), sizes), np.r_[0, np.cumsum(sizes)[:-1]].astype(np.int64),
+        np.vstack([pc.points - pc.points[0] for pc in pieces]),
+        np.concatenate([pc.t[:, :, 3:] for pc in pieces]),
+        np.vstack([pc.u_ma for pc in pieces]), np.vstack([pc.u_c for pc in pieces]),
+    )
     return Pieces(
         pieces, beam_of, seg_pts,
         {k: np.stack(v) for k, v in const.items()},
         {k: np.stack(v) for k, v in per.items()},
         {k: np.stack(v) for k, v in fix.items()},
+        verts,
     )
