@@ -4,7 +4,11 @@
 - in the small-load limit it equals the linear condensation (linear elasticity);
 - its Lorentz potential's virtual work equals that of the vertex forces ``I dl x B`` computed
   from the wire's current shape (follower loads; finite differences);
-- the assembled gradient equals finite differences of the assembled energy.
+- the assembled gradient equals finite differences of the assembled energy, and the Hessian
+  (written out for the loads, automatic for the frame) finite differences of the gradient;
+- the mixed tangent is the exact Hessian when the stresses are the state's own;
+- the path-following solve lands on the same equilibrium from flat and warm on one beam, and
+  reaches the paper's deflections on the 4x4.
 """
 
 import numpy as np
@@ -99,6 +103,51 @@ def test_assembled_gradient_matches_finite_differences():
         e[j] = 1e-6
         fd = (asm.energy(q + e) - asm.energy(q - e)) / 2e-6
         assert g[j] == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+def test_hessian_matches_finite_differences_of_the_gradient_and_the_mixed_tangent_reduces_to_it():
+    s = get_sample("2x2-nonlinear")
+    red = build_corot(s, FieldSpec(), piece_mm=2.0)
+    rng = np.random.default_rng(2)
+    data = red.pieces.data(rng.uniform(-20, 20, len(s.beams)))
+    qe = rng.normal(size=(len(red.pieces.pieces), 12)) * 0.2  # rotations of ~0.2 rad
+    _, g, h = corot.terms(qe, data)
+    dqe = rng.normal(size=qe.shape)
+    fd = (corot.gradients(qe + 1e-6 * dqe, data) - corot.gradients(qe - 1e-6 * dqe, data)) / 2e-6
+    hd = np.einsum("hij,hj->hi", h, dqe)
+    assert np.abs(fd - hd).max() < 1e-6 * np.abs(hd).max()
+    assert np.abs(g - corot.gradients(qe, data)).max() < 1e-12 * np.abs(g).max()
+    _, d = corot.frames(qe, data["chord"])
+    sig = np.einsum("hij,hj->hi", data["k"], d)
+    _, g_m, h_m, d_m, jac = corot.mixed_terms(qe, sig, data)
+    assert np.abs(h_m - h).max() < 1e-12 * np.abs(h).max() and np.abs(g_m - g).max() == 0.0
+    # another stress changes only the geometric part: sum_k (sig' - sig)_k grad^2 d_k
+    _, _, h_2, _, _ = corot.mixed_terms(qe, sig * 0.0, data)
+    assert np.abs(h_2 - h).max() > 1e-3 * np.abs(h).max()
+    fd_d = (corot.frames(qe + 1e-6 * dqe, data["chord"])[1] - corot.frames(qe - 1e-6 * dqe, data["chord"])[1]) / 2e-6
+    assert np.abs(fd_d - np.einsum("hij,hj->hi", jac, dqe)).max() < 1e-6 and np.allclose(d_m, d)
+
+
+def test_path_following_solve_one_beam_flat_equals_warm_and_the_4x4_reaches_the_paper_range():
+    s = get_sample("1x8-beams")
+    red = build_corot(s, FieldSpec(), piece_mm=1.0)
+    k = red.node_dof[s.node_names.index("n3_0"), 2]
+    cur = beam_currents_for(s, "row3", 27.5)
+    flat = solve_static(red, cur)
+    warm = solve_static(red, cur, solve_static(red, cur * 0.5).q)
+    assert warm.q[k] == pytest.approx(flat.q[k], rel=1e-6) and flat.q[k] > 3.5  # superelements: 0.81 mm
+    assert flat.step_mm < 1e-6 and warm.iterations < flat.iterations
+
+    from twin.actuation.network import build_network
+
+    s4 = get_sample("4x4")
+    red4 = build_corot(s4, FieldSpec(), piece_mm=1.4)
+    volts = np.random.default_rng(0).uniform(0.0, 4.0, s4.n_ports)  # as the benchmark draws them
+    i = build_network(s4).current_matrix @ volts
+    i *= min(1.0, 27.5 / np.abs(i).max())
+    res = solve_static(red4, i)
+    z = res.q[red4.node_dof[:, 2]]
+    assert res.step_mm < 1e-6 and 0.15 * s4.length_mm < np.abs(z).max() < 0.45 * s4.length_mm
 
 
 def test_twin_backend_runs_the_corotational_model_and_renders_it():

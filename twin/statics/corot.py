@@ -94,10 +94,22 @@ def _frame(qe: Any, chord: Any) -> tuple[Any, Any]:
     carries the reference chord onto the current chord; the local deformation is the end rotations
     relative to it and the chord stretch.
     """
-    qa, qb = _quat_from_rotvec(qe[3:6]), _quat_from_rotvec(qe[9:12])
+    return _frame_v(_SELECT @ qe, chord)
+
+
+#: the 9 of a piece's 12 end dofs that its frame and deformation depend on: both end rotations
+#: and the relative translation (a rigid translation changes neither)
+_SELECT = np.zeros((9, 12))
+_SELECT[0:3, 3:6] = _SELECT[3:6, 9:12] = _SELECT[6:9, 6:9] = np.eye(3)
+_SELECT[6:9, 0:3] = -np.eye(3)
+
+
+def _frame_v(v: Any, chord: Any) -> tuple[Any, Any]:
+    """``_frame`` of ``v = (th_a, th_b, u_b - u_a)`` (9,)."""
+    qa, qb = _quat_from_rotvec(v[0:3]), _quat_from_rotvec(v[3:6])
     qm = qa + qb
     qm = qm / jnp.sqrt(qm @ qm)
-    c = chord + qe[6:9] - qe[0:3]
+    c = chord + v[6:9]
     lc = jnp.sqrt(c @ c)
     l0 = jnp.sqrt(chord @ chord)
     c0 = _qmat(qm) @ (chord / l0)
@@ -112,15 +124,25 @@ def _frame(qe: Any, chord: Any) -> tuple[Any, Any]:
     return rot, d
 
 
-def piece_energy(qe: Any, p: dict[str, Any]) -> Any:
-    """Total potential (mN mm) of one piece for its end dofs ``qe`` (12,) and data ``p``."""
-    rot, d = _frame(qe, p["chord"])
-    strain = 0.5 * d @ (p["k"] @ d)
+def _z(qe: Any, chord: Any) -> Any:
+    """The piece's energy variables (24,): end a's translation, the corotated frame (row-major)
+    and the local deformation. The energy is a low-order polynomial in them (``_load``)."""
+    rot, d = _frame(qe, chord)
+    return jnp.concatenate([qe[0:3], rot.ravel(), d])
+
+
+def _z21(v: Any, chord: Any) -> Any:
+    rot, d = _frame_v(v, chord)
+    return jnp.concatenate([rot.ravel(), d])
+
+
+def _load(z: Any, p: dict[str, Any]) -> Any:
+    """Load potential (mN mm) of one piece: dead loads and the follower Lorentz load, in ``z``."""
+    a, rot, d = z[0:3], z[3:12].reshape(3, 3), z[12:24]
     # dead loads on the vertices x_j = x_a + R_e Q_j, Q_j = P_j + T_j d
-    dead = -(p["f_tot"] @ qe[0:3]) - jnp.sum(rot * (p["f_p"] + p["f_t"] @ d))
+    dead = -(p["f_tot"] @ a) - jnp.sum(rot * (p["f_p"] + p["f_t"] @ d))
     # Lorentz load beyond first order: -1/2 b . sum_j u_j x u_(j+1), u_j = a + R_e Q_j - P_j
     b = p["b"]
-    a = qe[0:3]
     v_n = rot @ (p["chord"] + d[6:9]) - p["chord"]
     w = p["w0"] + (p["h1"] + p["h1p"]) @ d  # sum_j Q_j (x) Q_(j+1) to first order in d
     s_qq = jnp.einsum("rkl,kl->r", EPS, w) + (p["q2"] @ d) @ d
@@ -133,7 +155,70 @@ def piece_energy(qe: Any, p: dict[str, Any]) -> Any:
         - jnp.einsum("rkl,r,lm,km->", EPS, b, rot, gp)
         + b @ jnp.einsum("rkl,kl->r", EPS, p["w0"])
     )
-    return strain + dead - 0.5 * bs
+    return dead - 0.5 * bs
+
+
+def _load_hessian(z: Any, p: dict[str, Any]) -> Any:
+    """The Hessian (24, 24) of ``_load`` in ``z``, written out: the load is linear in ``a`` and
+    in the frame, so only the mixed blocks and the ``d d`` block of the vector area are nonzero
+    (``tests/test_twin_corot.py`` checks it against automatic differentiation)."""
+    a, rot, d = z[0:3], z[3:12].reshape(3, 3), z[12:24]
+    b = p["b"]
+    e_b = jnp.einsum("rkl,r->kl", EPS, b)  # E_kl = eps_rkl b_r
+    cd = p["chord"] + d[6:9]
+    # -1/2 b . (a x v_n), v_n = R (c + d_t) - c
+    h_ar = -0.5 * jnp.einsum("st,m->stm", e_b, cd).reshape(3, 9)
+    h_ad = jnp.zeros((3, 12)).at[:, 6:9].set(-0.5 * e_b @ rot)
+    h_rd = jnp.zeros((3, 3, 12)).at[:, :, 6:9].set(-0.5 * jnp.einsum("s,st,mn->tmn", a, e_b, jnp.eye(3)))
+    # dead loads
+    h_rd = h_rd - p["f_t"]
+    # -1/2 (R' b) . s_qq(d)
+    q2s = p["q2"] + jnp.swapaxes(p["q2"], 1, 2)
+    s_d = jnp.einsum("mkl,kln->mn", EPS, p["h1"] + p["h1p"]) + q2s @ d  # (3, 12)
+    h_rd = h_rd - 0.5 * jnp.einsum("k,mn->kmn", b, s_d)
+    h_dd = -0.5 * jnp.einsum("m,mij->ij", rot.T @ b, q2s)
+    # +1/2 eps b R g and +1/2 eps b R gp
+    h_rd = h_rd + 0.5 * jnp.einsum("kl,mln->kmn", e_b, p["h1"])
+    h_rd = h_rd + 0.5 * jnp.einsum("kl,kmn->lmn", e_b, p["h1p"])
+    h_rd = h_rd.reshape(9, 12)
+    h = jnp.zeros((24, 24))
+    h = h.at[0:3, 3:12].set(h_ar).at[3:12, 0:3].set(h_ar.T)
+    h = h.at[0:3, 12:24].set(h_ad).at[12:24, 0:3].set(h_ad.T)
+    h = h.at[3:12, 12:24].set(h_rd).at[12:24, 3:12].set(h_rd.T)
+    return h.at[12:24, 12:24].set(h_dd)
+
+
+def piece_energy(qe: Any, p: dict[str, Any]) -> Any:
+    """Total potential (mN mm) of one piece for its end dofs ``qe`` (12,) and data ``p``."""
+    z = _z(qe, p["chord"])
+    d = z[12:24]
+    return 0.5 * d @ (p["k"] @ d) + _load(z, p)
+
+
+def _piece_terms(qe: Any, sig: Any, p: dict[str, Any]) -> tuple[Any, Any, Any, Any, Any]:
+    """Energy, gradient, tangent, local deformation ``d`` and its Jacobian of one piece.
+
+    The tangent is the Hessian by the chain rule through ``z``: ``Jz' (H_load + K) Jz +
+    sum_k w_k grad^2 z_k`` with ``w`` the energy's gradient in ``z``, except that the strain part
+    of ``w`` is the stress ``sig`` (12,) passed in rather than ``K d``: with ``sig = K d`` it is the
+    exact Hessian; with the stress extrapolated linearly from the last Newton step it is the
+    mixed-integration-point tangent (Magisano, Leonetti and Garcea 2017), whose Newton steps do not
+    mistake the second-order stretch of a stiff piece turned by the previous step for a real load.
+    """
+    sel = jnp.asarray(_SELECT)
+    v = sel @ qe
+    z21 = _z21(v, p["chord"])
+    z = jnp.concatenate([qe[0:3], z21])
+    jz = jnp.concatenate([jnp.eye(3, 12), jax.jacfwd(_z21)(v, p["chord"]) @ sel])
+    d = z[12:24]
+    kd = p["k"] @ d
+    load, g_load = jax.value_and_grad(_load)(z, p)
+    energy = 0.5 * d @ kd + load
+    grad = jz.T @ (g_load + jnp.concatenate([jnp.zeros(12), kd]))
+    h_z = _load_hessian(z, p).at[12:24, 12:24].add(p["k"])
+    w = g_load[3:24] + jnp.concatenate([jnp.zeros(9), sig])
+    hess = jz.T @ h_z @ jz + sel.T @ jax.hessian(lambda u: w @ _z21(u, p["chord"]))(v) @ sel
+    return energy, grad, hess, d, jz[12:24]
 
 
 def local_frames(qe: Any, chord: Any) -> tuple[Any, Any]:
@@ -141,13 +226,9 @@ def local_frames(qe: Any, chord: Any) -> tuple[Any, Any]:
     return jax.vmap(_frame)(qe, chord)
 
 
-def _piece_terms(qe: Any, p: dict[str, Any]) -> tuple[Any, Any, Any]:
-    e, g = jax.value_and_grad(piece_energy)(qe, p)
-    return e, g, jax.hessian(piece_energy)(qe, p)
-
-
 _energy_all = jax.jit(jax.vmap(piece_energy))
 _terms_all = jax.jit(jax.vmap(_piece_terms))
+_exact_all = jax.jit(jax.vmap(lambda qe, p: _piece_terms(qe, p["k"] @ _frame(qe, p["chord"])[1], p)[:3]))
 _grad_all = jax.jit(jax.vmap(jax.grad(piece_energy)))
 _frames_all = jax.jit(local_frames)
 
@@ -163,9 +244,16 @@ def gradients(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> 
 
 def terms(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> tuple[
         NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Energies (H,), gradients (H, 12) and Hessians (H, 12, 12) of all pieces."""
-    e, g, h = _terms_all(qe, data)
+    """Energies (H,), gradients (H, 12) and exact Hessians (H, 12, 12) of all pieces."""
+    e, g, h = _exact_all(qe, data)
     return np.asarray(e), np.asarray(g), np.asarray(h)
+
+
+def mixed_terms(qe: NDArray[np.float64], sig: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> tuple[
+        NDArray[np.float64], ...]:
+    """Energies (H,), gradients (H, 12), mixed tangents (H, 12, 12) for the piece stresses ``sig``
+    (H, 12), local deformations (H, 12) and their Jacobians (H, 12, 12): see ``_piece_terms``."""
+    return tuple(np.asarray(x) for x in _terms_all(qe, sig, data))
 
 
 def frames(qe: NDArray[np.float64], chord: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:

@@ -119,6 +119,25 @@ class Assembler(SuperelementAssembler):
         hmat = sp.csc_matrix((hess_e[self._okm], self._rc), shape=(n, n))
         return float(energy_e.sum()), grad, hmat
 
+    def mixed(self, qg: NDArray[np.float64], sig: NDArray[np.float64]) -> tuple[
+            NDArray[np.float64], sp.csc_matrix, NDArray[np.float64], NDArray[np.float64]]:
+        """Gradient (n_dof,), mixed tangent for the piece stresses ``sig`` (H, 12), and the pieces'
+        local deformations (H, 12) and their Jacobians (H, 12, 12) at ``qg``."""
+        _, grad_e, hess_e, d, jac = corot.mixed_terms(self.gather(qg), sig, self.data)
+        n = self.red.n_dof
+        grad = np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=n).astype(np.float64)
+        return grad, sp.csc_matrix((hess_e[self._okm], self._rc), shape=(n, n)), d, jac
+
+
+def _factor(hmat: sp.csc_matrix) -> spla.SuperLU | None:
+    """LU of a symmetric tangent: symmetric ordering, diagonal pivots preferred (2-3x faster than
+    the default column ordering here, with a third of its fill); None when singular."""
+    try:
+        return spla.splu(hmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.01,
+                         options={"SymmetricMode": True})
+    except RuntimeError:
+        return None
+
 
 def _shifted_direction(hmat: sp.csc_matrix, grad: NDArray[np.float64], cache: TangentCache | None) -> NDArray[
         np.float64]:
@@ -177,6 +196,164 @@ def _plain_newton(asm: Assembler, q: NDArray[np.float64], nodes: NDArray[np.int6
     return None
 
 
+#: load-path steps: a Newton corrector that has not converged in this many iterations, or whose
+#: update grows past BLOW times its first (at least 10 um), fails and the step is shortened
+CORRECTOR_ITER = 8
+BLOW = 10.0
+#: intermediate points of the load path are solved to 0.1 um, the last one to ``tol_mm``
+PATH_TOL_MM = 1e-4
+#: the shortest load-path step before the path counts as stalled (a limit point: snap-through)
+MIN_STEP = 1.0 / 1024
+
+
+def _stress(data: dict[str, NDArray[np.float64]], qe: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The pieces' stresses ``K d`` (H, 12) at end dofs ``qe``."""
+    _, d = corot.frames(qe, data["chord"])
+    return np.einsum("hij,hj->hi", data["k"], d)
+
+
+@dataclass
+class _Point:
+    """A solved point of the load path: state, piece stresses, the last tangent (its LU and the
+    deformation Jacobians it was built with) and the Newton counts."""
+
+    q: NDArray[np.float64]
+    sig: NDArray[np.float64]
+    lu: spla.SuperLU | None
+    jac: NDArray[np.float64] | None
+    iterations: int
+    step: float
+    residual: float
+
+
+def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Point, nodes: NDArray[np.int64],
+               tol_mm: float) -> tuple[_Point | None, int]:
+    """Newton with the mixed tangent on ``g(q) - (1 - lam) r0 = 0``; (None, iterations) when it
+    fails (a singular tangent, a growing update, or no convergence in CORRECTOR_ITER)."""
+    q, sig = start.q, start.sig
+    k = asm.data["k"]
+    steps: list[float] = []
+    for it in range(1, CORRECTOR_ITER + 1):
+        grad, hmat, d, jac = asm.mixed(q, sig)
+        grad = grad - (1.0 - lam) * r0
+        lu = _factor(hmat)
+        if lu is None:
+            return None, it
+        dq = np.asarray(lu.solve(-grad), dtype=np.float64)
+        step = float(np.abs(dq[nodes]).max()) if nodes.size else float(np.abs(dq).max())
+        if not np.isfinite(step) or (steps and step > BLOW * max(steps[0], 1e-2)):
+            return None, it
+        # the stresses follow the linearised deformation, not the deformation of the new state
+        sig = np.einsum("hij,hj->hi", k, d + np.einsum("hij,hj->hi", jac, asm.gather(dq)))
+        q = q + dq
+        steps.append(step)
+        if _converged(steps, tol_mm):
+            return _Point(q, sig, lu, jac, it, step, float(np.abs(grad).max())), it
+    return None, CORRECTOR_ITER
+
+
+def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], tol_mm: float, max_iter: int,
+            first_step: float) -> tuple[_Point, int, int]:
+    """Follow the equilibrium from ``q0`` to the loads of ``asm`` along the Newton homotopy
+    ``g(q) - (1 - lam) g(q0) = 0``, lam from 0 to 1 (``q0`` solves it at lam = 0: from an
+    equilibrium under other loads it is the quasi-static path as those loads change into these;
+    from flat, all loads grow together).
+
+    Each step predicts along the path's tangent (one solve with the last LU) and corrects with
+    mixed-tangent Newton; steps double after a quick corrector and shrink after a failed one.
+    Where the steps shrink below MIN_STEP the path has a limit point and the equilibrium snaps
+    through: the solve then minimises the homotopy's energy at the next load (``_jump``), as the
+    device jumps to a neighbouring stable state, and goes on from there.
+    Returns (the end point, Newton iterations spent, snap-throughs).
+    """
+    r0 = asm.gradient(q0)
+    point = _Point(q0, _stress(asm.data, asm.gather(q0)), None, None, 0, np.inf, float(np.abs(r0).max()))
+    lam, dl, total, jumps = 0.0, first_step, 0, 0
+    k = asm.data["k"]
+    while total < max_iter:
+        l1 = min(1.0, lam + dl)
+        tol = tol_mm if l1 == 1.0 else max(tol_mm, PATH_TOL_MM)
+        start = point
+        if point.lu is not None and point.jac is not None:  # tangent predictor
+            dq = -(l1 - lam) * np.asarray(point.lu.solve(r0), dtype=np.float64)
+            if np.all(np.isfinite(dq)):
+                sig = point.sig + np.einsum("hij,hj->hi", k, np.einsum("hij,hj->hi", point.jac, asm.gather(dq)))
+                start = _Point(point.q + dq, sig, None, None, 0, np.inf, np.inf)
+        new, used = _corrector(asm, r0, l1, start, nodes, tol)
+        total += used
+        if new is None and dl * 0.5 < MIN_STEP:
+            if jumps == MAX_JUMPS:
+                break
+            new, used = _jump(asm, r0, l1, point.q, nodes, tol, max_iter - total)
+            total, jumps = total + used, jumps + 1
+            dl = 2 * MIN_STEP
+        elif new is None:
+            dl *= 0.5
+            continue
+        lam, point = l1, new
+        if lam == 1.0:
+            return point, total, jumps
+        dl = min(1.0, 2.0 * dl) if used <= 3 else (0.7 * dl if used >= 6 else dl)
+    raise DeviceError(f"static solve: no equilibrium reached in {total} Newton iterations "
+                      f"({jumps} snap-throughs, load path at {lam:.4f})")
+
+
+def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], nodes: NDArray[np.int64],
+          tol_mm: float, max_iter: int) -> tuple[_Point, int]:
+    """A stable equilibrium of ``g(q) - (1 - lam) r0 = 0`` near ``q``: Newton with an Armijo
+    search on its energy ``E(q) - (1 - lam) r0 . q`` (a shifted Hessian where it is indefinite)
+    along the curve ``q + a dq + a^2/2 acc``, whose second-order term ``acc`` (the geodesic
+    acceleration: the Newton correction of the gradient's second directional derivative along
+    ``dq``) keeps the stiff ribbon pieces from stretching as the step turns them; it hands over
+    to the mixed-tangent corrector once the update is below 10 um and shrinking."""
+    q = np.array(q, dtype=float)
+    step, tried = np.inf, np.inf
+
+    def energy(x: NDArray[np.float64]) -> float:
+        return asm.energy(x) - (1.0 - lam) * float(r0 @ x)
+
+    used = 0
+    while used < max_iter:
+        if step < 1e-2 and step < 0.25 * tried:
+            tried = step
+            start = _Point(q, _stress(asm.data, asm.gather(q)), None, None, 0, np.inf, np.inf)
+            new, n = _corrector(asm, r0, lam, start, nodes, tol_mm)
+            used += n
+            if new is not None:
+                return new, used
+        used += 1
+        e0, grad, hmat = asm.terms(q)
+        e0 -= (1.0 - lam) * float(r0 @ q)
+        grad = grad - (1.0 - lam) * r0
+        lu = _factor(hmat)
+        dq = np.full(len(q), np.nan) if lu is None else np.asarray(lu.solve(-grad), dtype=np.float64)
+        if not (np.all(np.isfinite(dq)) and float(grad @ dq) < 0):
+            dq = _shifted_direction(hmat, grad, cache := TangentCache())
+            lu = cache.lu
+        assert lu is not None
+        h = min(1.0, 1e-2 / max(float(np.abs(dq).max()), 1e-300))
+        g2 = (asm.gradient(q + h * dq) + asm.gradient(q - h * dq) - 2.0 * (grad + (1.0 - lam) * r0)) / h**2
+        acc = np.asarray(lu.solve(-g2), dtype=np.float64)
+        if not np.all(np.isfinite(acc)):
+            acc = np.zeros_like(q)
+        slope = float(grad @ dq)
+        step = float(np.abs(dq[nodes]).max()) if nodes.size else float(np.abs(dq).max())
+        alpha = 1.0
+        for _ in range(40):
+            if energy(q + alpha * dq + 0.5 * alpha**2 * acc) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
+                break
+            alpha *= 0.5
+        q = q + alpha * dq + 0.5 * alpha**2 * acc
+    raise DeviceError(f"static solve: the snap-through at load path {lam:.4f} found no stable state "
+                      f"in {max_iter} Newton iterations (last step {step:.3g} mm)")
+
+
+#: the first load-path step from flat (from a warm start the whole change is tried at once)
+FLAT_FIRST_STEP = 0.25
+#: snap-throughs one solve may follow before it gives up
+MAX_JUMPS = 4
+
+
 def solve_static(
     red: CorotModel,
     beam_current_ma: NDArray[np.float64],
@@ -186,62 +363,26 @@ def solve_static(
     max_iter: int = 400,
     cache: TangentCache | None = None,
 ) -> StaticResult:
-    """Equilibrium under the given beam currents (mA, ``sample.beams`` order).
+    """Equilibrium under the given beam currents (mA, ``sample.beams`` order), reached quasi-statically.
+
+    From ``q0`` (an equilibrium under other currents) the solve follows the equilibrium as the
+    loads change into the given ones, trying the whole change in one step first; from flat
+    (``q0`` None) all loads, gravity included, grow together from zero, FLAT_FIRST_STEP of them
+    first (``_follow``). So the answer is a defined one where the legs' out-of-plane states have
+    several equilibria: the state reached when the loads change slowly along that path, with a
+    snap-through to the neighbouring stable state where the path has a limit point. Each step is
+    corrected by Newton's method with the mixed tangent (piece stresses extrapolated linearly,
+    ``twin.statics.corot._piece_terms``), which converges in a few iterations where the
+    displacement tangent needs dozens with a line search.
 
     Stops when the largest Newton update of any node translation is below ``tol_mm`` (default
     0.1 nm), or below ``max(10 tol_mm, STALL_MM)`` (0.1 um) for four updates that no longer shrink
-    (the round-off floor, or a nearly singular Hessian next to a neighbouring equilibrium), or below
-    ``STALL_LOOSE_MM`` (1 um) for ten updates that made no progress; ``step_mm`` of the result says
-    which.
-
-    From a warm start ``q0`` (an equilibrium under nearby currents) the solve first takes full
-    Newton steps, which converge in a few iterations; an energy line search would reject them,
-    since a straight step that turns the stiff ribbon's pieces stretches them to second order. When
-    the full steps stop contracting, or from flat, it runs Newton with an Armijo line search on the
-    total energy, which converges from any start. ``cache`` keeps the last factorised Hessian
-    between calls: the next solve's Newton steps are then conjugate gradients preconditioned by it
-    (a few triangular solves instead of a factorisation), with a fresh factorisation whenever that
-    does not converge.
+    (the round-off floor), or below ``STALL_LOOSE_MM`` (1 um) for ten updates that made no
+    progress; ``step_mm`` of the result says which. ``iterations`` counts every Newton iteration
+    of the path. ``cache`` is accepted for the superelement solver's signature and not used.
     """
-    data = element_loads(red, np.asarray(beam_current_ma, dtype=float))
-    asm = Assembler(red, data)
-    nodes = red.node_dof.ravel()
-    n_plain = 0
-    if q0 is not None:
-        plain = _plain_newton(asm, np.array(q0, dtype=float), nodes, tol_mm, 12, cache)
-        if plain is not None:
-            return StaticResult(*plain)
-        n_plain = 12
-    q = np.zeros(red.n_dof) if q0 is None else np.array(q0, dtype=float)
-    step = np.inf
-    steps: list[float] = []
-    for it in range(1, max_iter + 1):
-        e0, grad, hmat = asm.terms(q)
-        res = float(np.abs(grad).max())
-        dq = _newton_direction(hmat, grad, cache)
-        if not (np.all(np.isfinite(dq)) and float(grad @ dq) < 0):
-            # singular or indefinite Hessian (a compressed or buckling piece): shift it towards
-            # positive definite until the step is a descent direction
-            dq = _shifted_direction(hmat, grad, cache)
-        alpha = 1.0
-        slope = float(grad @ dq)
-        step = float(np.abs(dq[nodes]).max()) if nodes.size else 0.0  # the full Newton step, not alpha dq
-        # line search only where the energy can resolve the step (its round-off floor is ~1e-14
-        # mN mm); close to the answer, full steps
-        searched = float(np.abs(dq).max()) > 1e-4 and -slope > 1e-11
-        for _ in range(40 if searched else 0):
-            if asm.energy(q + alpha * dq) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
-                break
-            alpha *= 0.5
-        if searched and alpha < 1e-3 and step < 1e-2:
-            # stalled next to the answer (the step turns stiff pieces): full Newton steps from here
-            plain = _plain_newton(asm, q, nodes, tol_mm, 12, cache)
-            if plain is not None:
-                return StaticResult(plain[0], n_plain + it + plain[1], plain[2], plain[3])
-        q = q + alpha * dq
-        steps.append(step)
-        if _converged(steps, tol_mm):
-            return StaticResult(q, n_plain + it, step, res)
-    raise DeviceError(
-        f"static solve did not converge in {max_iter} Newton iterations (last step {step:.3g} mm)"
-    )
+    del cache
+    asm = Assembler(red, element_loads(red, np.asarray(beam_current_ma, dtype=float)))
+    start, first = (np.zeros(red.n_dof), FLAT_FIRST_STEP) if q0 is None else (np.array(q0, dtype=float), 1.0)
+    end, used, _ = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first)
+    return StaticResult(end.q, used, end.step, end.residual)
