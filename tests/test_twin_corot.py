@@ -137,6 +137,13 @@ def test_path_following_solve_one_beam_flat_equals_warm_and_the_4x4_reaches_the_
     warm = solve_static(red, cur, solve_static(red, cur * 0.5).q)
     assert warm.q[k] == pytest.approx(flat.q[k], rel=1e-6) and flat.q[k] > 3.5  # superelements: 0.81 mm
     assert flat.step_mm < 1e-6 and warm.iterations < flat.iterations
+    # the tangent kept from the solve that ended at the start makes the first step a chord step
+    from twin.statics.solver import TangentCache
+
+    cache = TangentCache()
+    half = solve_static(red, cur * 0.5, cache=cache)
+    bare, kept = solve_static(red, cur * 0.55, half.q), solve_static(red, cur * 0.55, half.q, cache=cache)
+    assert np.abs(kept.q - bare.q).max() < 1e-9 and kept.iterations < bare.iterations
 
     from twin.actuation.network import build_network
 

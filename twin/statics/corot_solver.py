@@ -253,7 +253,7 @@ def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Poin
 
 
 def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], tol_mm: float, max_iter: int,
-            first_step: float) -> tuple[_Point, int, int]:
+            first_step: float, known: _Point | None = None) -> tuple[_Point, int, int]:
     """Follow the equilibrium from ``q0`` to the loads of ``asm`` along the Newton homotopy
     ``g(q) - (1 - lam) g(q0) = 0``, lam from 0 to 1 (``q0`` solves it at lam = 0: from an
     equilibrium under other loads it is the quasi-static path as those loads change into these;
@@ -264,10 +264,14 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
     Where the steps shrink below MIN_STEP the path has a limit point and the equilibrium snaps
     through: the solve then minimises the homotopy's energy at the next load (``_jump``), as the
     device jumps to a neighbouring stable state, and goes on from there.
+    ``known``: the last tangent at ``q0`` from the solve that ended there, which makes the first
+    predictor a chord step instead of a bare start.
     Returns (the end point, Newton iterations spent, snap-throughs).
     """
     r0 = asm.gradient(q0)
     point = _Point(q0, _stress(asm.data, asm.gather(q0)), None, None, 0, np.inf, float(np.abs(r0).max()))
+    if known is not None:
+        point.lu, point.jac, point.sig = known.lu, known.jac, known.sig
     lam, dl, total, jumps = 0.0, first_step, 0, 0
     k = asm.data["k"]
     while total < max_iter:
@@ -379,10 +383,16 @@ def solve_static(
     0.1 nm), or below ``max(10 tol_mm, STALL_MM)`` (0.1 um) for four updates that no longer shrink
     (the round-off floor), or below ``STALL_LOOSE_MM`` (1 um) for ten updates that made no
     progress; ``step_mm`` of the result says which. ``iterations`` counts every Newton iteration
-    of the path. ``cache`` is accepted for the superelement solver's signature and not used.
+    of the path. ``cache`` keeps the last tangent of a solve: when the next one starts from that
+    solve's answer, its first predictor is a chord step with it (saving a tangent).
     """
-    del cache
     asm = Assembler(red, element_loads(red, np.asarray(beam_current_ma, dtype=float)))
     start, first = (np.zeros(red.n_dof), FLAT_FIRST_STEP) if q0 is None else (np.array(q0, dtype=float), 1.0)
-    end, used, _ = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first)
+    known = None
+    if cache is not None and cache.lu is not None and cache.q is not None and q0 is not None and (
+            cache.q.shape == start.shape and np.array_equal(cache.q, start)):
+        known = _Point(start, cache.extra["sig"], cache.lu, cache.extra["jac"], 0, np.inf, np.inf)
+    end, used, _ = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first, known)
+    if cache is not None and end.jac is not None:
+        cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), {"sig": end.sig, "jac": end.jac}
     return StaticResult(end.q, used, end.step, end.residual)

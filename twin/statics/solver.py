@@ -232,10 +232,14 @@ class Assembler:
 
 
 class TangentCache:
-    """The last factorised tangent of one model, reused by its next solve (see :func:`solve_static`)."""
+    """The last factorised tangent of one model, reused by its next solve (see :func:`solve_static`);
+    the corotational solver also keeps the state it belongs to (``q``) and what its predictor
+    needs there (``extra``)."""
 
     def __init__(self) -> None:
         self.lu: spla.SuperLU | None = None
+        self.q: NDArray[np.float64] | None = None
+        self.extra: dict[str, NDArray[np.float64]] = {}
 
 
 def _newton_direction(hmat: sp.csc_matrix, grad: NDArray[np.float64], cache: TangentCache | None) -> NDArray[
