@@ -157,6 +157,28 @@ def test_path_following_solve_one_beam_flat_equals_warm_and_the_4x4_reaches_the_
     assert res.step_mm < 1e-6 and 0.15 * s4.length_mm < np.abs(z).max() < 0.45 * s4.length_mm
 
 
+def test_solve_ends_on_a_stable_equilibrium_the_same_from_flat_and_from_rest():
+    """On the 2x2 at W0 = S0 = 1.5 V the load path from flat passes bifurcations of the legs'
+    out-of-plane states; Newton alone would follow the branch that turns unstable (3 negative
+    eigenvalues at its end). The solve leaves such branches downhill, so its answer is a minimum."""
+    from twin.actuation.network import build_network
+    from twin.statics.corot_solver import _Point, _unstable_direction
+
+    s = get_sample("2x2-nonlinear")
+    red = build_corot(s, FieldSpec())
+    target = build_network(s).current_matrix @ np.array([1.5, 0, 0, 0, 1.5, 0, 0, 0])
+    rest = solve_static(red, np.zeros(len(s.beams))).q
+    flat, warm = solve_static(red, target), solve_static(red, target, rest)
+    for q in (flat.q, warm.q):
+        _, _, h = Assembler(red, red.pieces.data(target)).terms(q)
+        assert _unstable_direction(_Point(q, q, None, None, 0, 0.0, 0.0, h.tocsc())) is None
+        w = spla.eigsh(h, k=2, sigma=-1e-2, which="LM", return_eigenvectors=False, tol=1e-8, maxiter=20000)
+        assert w.min() > 0
+    z = red.node_dof[:, 2]
+    du = (flat.q - warm.q)[z]
+    assert np.abs(du).max() < 0.01 * np.abs((flat.q - rest)[z]).max()
+
+
 def test_twin_backend_runs_the_corotational_model_and_renders_it():
     from control.errors import ConfigError
     from twin.backend import SimSpec, open_twin

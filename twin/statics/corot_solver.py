@@ -19,6 +19,7 @@ rotation (``rigid``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -203,7 +204,9 @@ BLOW = 10.0
 #: intermediate points of the load path are solved to 0.1 um, the last one to ``tol_mm``
 PATH_TOL_MM = 1e-4
 #: the shortest load-path step before the path counts as stalled (a limit point: snap-through)
-MIN_STEP = 1.0 / 1024
+MIN_STEP = 1.0 / 128
+#: Newton iterations one snap-through may take
+JUMP_ITER = 300
 
 
 def _stress(data: dict[str, NDArray[np.float64]], qe: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -224,6 +227,7 @@ class _Point:
     iterations: int
     step: float
     residual: float
+    hmat: sp.csc_matrix | None = None
 
 
 def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Point, nodes: NDArray[np.int64],
@@ -248,7 +252,7 @@ def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Poin
         q = q + dq
         steps.append(step)
         if _converged(steps, tol_mm):
-            return _Point(q, sig, lu, jac, it, step, float(np.abs(grad).max())), it
+            return _Point(q, sig, lu, jac, it, step, float(np.abs(grad).max()), hmat), it
     return None, CORRECTOR_ITER
 
 
@@ -262,8 +266,8 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
     Each step predicts along the path's tangent (one solve with the last LU) and corrects with
     mixed-tangent Newton; steps double after a quick corrector and shrink after a failed one.
     Where the steps shrink below MIN_STEP the path has a limit point and the equilibrium snaps
-    through: the solve then minimises the homotopy's energy at the next load (``_jump``), as the
-    device jumps to a neighbouring stable state, and goes on from there.
+    through: the solve then minimises the total energy under the final loads from the last state
+    of the path (``_jump``), as the device would jump to a stable state and settle there.
     ``known``: the last tangent at ``q0`` from the solve that ended there, which makes the first
     predictor a chord step instead of a bare start.
     Returns (the end point, Newton iterations spent, snap-throughs).
@@ -272,7 +276,7 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
     point = _Point(q0, _stress(asm.data, asm.gather(q0)), None, None, 0, np.inf, float(np.abs(r0).max()))
     if known is not None:
         point.lu, point.jac, point.sig = known.lu, known.jac, known.sig
-    lam, dl, total, jumps = 0.0, first_step, 0, 0
+    lam, dl, total, flips = 0.0, first_step, 0, 0
     k = asm.data["k"]
     while total < max_iter:
         l1 = min(1.0, lam + dl)
@@ -285,33 +289,86 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
                 start = _Point(point.q + dq, sig, None, None, 0, np.inf, np.inf)
         new, used = _corrector(asm, r0, l1, start, nodes, tol)
         total += used
-        if new is None and dl * 0.5 < MIN_STEP:
-            if jumps == MAX_JUMPS:
-                break
-            new, used = _jump(asm, r0, l1, point.q, nodes, tol, max_iter - total)
-            total, jumps = total + used, jumps + 1
-            dl = 2 * MIN_STEP
-        elif new is None:
+        if new is None and dl * 0.5 < MIN_STEP:  # a limit point: snap through and settle
+            end, used = _jump(asm, r0, 1.0, point.q, nodes, tol_mm, JUMP_ITER)
+            return end, total + used, 1
+        if new is None:
             dl *= 0.5
             continue
+        if flips < MAX_FLIPS and _unstable_direction(new) is not None:
+            # the path has gone through a bifurcation onto an unstable branch: leave it downhill
+            new, used = _jump(asm, r0, l1, new.q, nodes, tol, JUMP_ITER)
+            total, flips = total + used, flips + 1
         lam, point = l1, new
         if lam == 1.0:
-            return point, total, jumps
+            return point, total, flips
         dl = min(1.0, 2.0 * dl) if used <= 3 else (0.7 * dl if used >= 6 else dl)
-    raise DeviceError(f"static solve: no equilibrium reached in {total} Newton iterations "
-                      f"({jumps} snap-throughs, load path at {lam:.4f})")
+    raise DeviceError(f"static solve: no equilibrium reached in {total} Newton iterations (load path at {lam:.4f})")
+
+
+#: unstable branches one solve may leave before it accepts what it finds
+MAX_FLIPS = 8
+
+
+def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
+    """A direction of negative curvature of a solved point's tangent, or None when the tangent is
+    positive definite (a stable equilibrium). The LU pivoted on the diagonal, so it is an LDL'
+    factorisation and the negative pivots count the negative eigenvalues (Sylvester's law of
+    inertia); for the most negative pivot d_j, x = L'^-1 e_j gives x' H x = d_j < 0."""
+    lu, hmat = point.lu, point.hmat
+    if hmat is None:
+        return None
+    if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):  # pivoted off the diagonal: LDL' anew
+        try:
+            lu = spla.splu(hmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        except RuntimeError:
+            return None
+        if not np.array_equal(lu.perm_r, lu.perm_c):
+            return None
+    u = lu.U.tocsr()
+    d = u.diagonal()
+    j = int(np.argmin(d))
+    if d[j] >= 0:
+        return None
+    e = np.zeros(len(d))
+    e[j] = d[j]
+    x = spla.spsolve_triangular(u, e, lower=False)  # U = D L', so L' x = e_j
+    v = np.asarray(x, dtype=np.float64)[lu.perm_c]
+    if not (np.all(np.isfinite(v)) and float(v @ (hmat @ v)) < 0):
+        return None
+    return v
+
+
+def _downhill(energy: Any, q: NDArray[np.float64], down: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The lowest energy along +-``down`` from ``q``: largest dof moves from 1e-5 (mm or rad),
+    doubling (a straight move turns stiff pieces, which costs energy to fourth order, so it must
+    start small); ``q`` itself when neither way goes down."""
+    scale = 1.0 / max(float(np.abs(down).max()), 1e-300)  # often a local mode of one leg: no node moves
+    best, e_best = q, energy(q)
+    for sign in (1.0, -1.0):
+        for a in 1e-5 * 2.0 ** np.arange(20):
+            trial = q + sign * a * scale * down
+            e = energy(trial)
+            if e >= e_best:
+                break
+            best, e_best = trial, e
+    return best
 
 
 def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], nodes: NDArray[np.int64],
           tol_mm: float, max_iter: int) -> tuple[_Point, int]:
-    """A stable equilibrium of ``g(q) - (1 - lam) r0 = 0`` near ``q``: Newton with an Armijo
-    search on its energy ``E(q) - (1 - lam) r0 . q`` (a shifted Hessian where it is indefinite)
-    along the curve ``q + a dq + a^2/2 acc``, whose second-order term ``acc`` (the geodesic
-    acceleration: the Newton correction of the gradient's second directional derivative along
-    ``dq``) keeps the stiff ribbon pieces from stretching as the step turns them; it hands over
-    to the mixed-tangent corrector once the update is below 10 um and shrinking."""
+    """A stable equilibrium of ``g(q) - (1 - lam) r0 = 0`` near ``q`` (a snap-through's end, or
+    the way off an unstable branch): a descent on its energy ``E(q) - (1 - lam) r0 . q``. Where
+    the Hessian is indefinite, first downhill along a direction of negative curvature
+    (``_unstable_direction``); else a Newton step (shifted where not a descent direction) with an
+    Armijo search along the curve ``q + a dq + a^2/2 acc``, whose second-order term ``acc`` (the
+    geodesic acceleration: the Newton correction of the gradient's second directional derivative
+    along ``dq``) keeps the stiff ribbon pieces from stretching as the step turns them, or along
+    the straight step where that does better. It hands over to the mixed-tangent corrector once
+    the update is below 10 um and shrinking, and takes its answer when it is stable."""
     q = np.array(q, dtype=float)
     step, tried = np.inf, np.inf
+    steps: list[float] = []
 
     def energy(x: NDArray[np.float64]) -> float:
         return asm.energy(x) - (1.0 - lam) * float(r0 @ x)
@@ -323,13 +380,18 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             start = _Point(q, _stress(asm.data, asm.gather(q)), None, None, 0, np.inf, np.inf)
             new, n = _corrector(asm, r0, lam, start, nodes, tol_mm)
             used += n
-            if new is not None:
+            if new is not None and _unstable_direction(new) is None:
                 return new, used
         used += 1
         e0, grad, hmat = asm.terms(q)
         e0 -= (1.0 - lam) * float(r0 @ q)
         grad = grad - (1.0 - lam) * r0
         lu = _factor(hmat)
+        if lu is not None and (down := _unstable_direction(_Point(q, grad, lu, None, 0, 0.0, 0.0, hmat))) is not None:
+            moved = _downhill(energy, q, down)
+            if moved is not q:
+                q, step, tried = moved, np.inf, np.inf
+                continue
         dq = np.full(len(q), np.nan) if lu is None else np.asarray(lu.solve(-grad), dtype=np.float64)
         if not (np.all(np.isfinite(dq)) and float(grad @ dq) < 0):
             dq = _shifted_direction(hmat, grad, cache := TangentCache())
@@ -342,20 +404,24 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             acc = np.zeros_like(q)
         slope = float(grad @ dq)
         step = float(np.abs(dq[nodes]).max()) if nodes.size else float(np.abs(dq).max())
-        alpha = 1.0
-        for _ in range(40):
-            if energy(q + alpha * dq + 0.5 * alpha**2 * acc) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
+        alpha, trial = 1.0, q
+        for _ in range(40):  # the curve, or the straight step where it does better (far from the answer)
+            curve, line = q + alpha * dq + 0.5 * alpha**2 * acc, q + alpha * dq
+            e_curve, e_line = energy(curve), energy(line)
+            trial = curve if e_curve <= e_line else line
+            if min(e_curve, e_line) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
                 break
             alpha *= 0.5
-        q = q + alpha * dq + 0.5 * alpha**2 * acc
-    raise DeviceError(f"static solve: the snap-through at load path {lam:.4f} found no stable state "
-                      f"in {max_iter} Newton iterations (last step {step:.3g} mm)")
+        q = trial
+        steps.append(step)
+        if _converged(steps, tol_mm):  # settled by the minimiser itself (the corrector could not)
+            return _Point(q, _stress(asm.data, asm.gather(q)), None, None, used, step, float(np.abs(grad).max())), used
+    raise DeviceError(f"static solve: no stable state found in {max_iter} Newton iterations of the energy "
+                      f"search at load path {lam:.4f} (last step {step:.3g} mm)")
 
 
 #: the first load-path step from flat (from a warm start the whole change is tried at once)
 FLAT_FIRST_STEP = 0.25
-#: snap-throughs one solve may follow before it gives up
-MAX_JUMPS = 4
 
 
 def solve_static(
