@@ -295,10 +295,10 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
         if new is None:
             dl *= 0.5
             continue
-        if flips < MAX_FLIPS and _unstable_direction(new) is not None:
+        if (flips < MAX_FLIPS or l1 == 1.0) and _unstable_direction(new) is not None:
             # the path has gone through a bifurcation onto an unstable branch: leave it downhill
             new, used = _jump(asm, r0, l1, new.q, nodes, tol, JUMP_ITER)
-            total, flips = total + used, flips + 1
+            total, flips, dl = total + used, flips + 1, 0.5 * dl
         lam, point = l1, new
         if lam == 1.0:
             return point, total, flips
@@ -306,7 +306,7 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
     raise DeviceError(f"static solve: no equilibrium reached in {total} Newton iterations (load path at {lam:.4f})")
 
 
-#: unstable branches one solve may leave before it accepts what it finds
+#: unstable branches one path may leave on its way (its end is always made stable)
 MAX_FLIPS = 8
 
 
@@ -358,14 +358,15 @@ def _downhill(energy: Any, q: NDArray[np.float64], down: NDArray[np.float64]) ->
 def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], nodes: NDArray[np.int64],
           tol_mm: float, max_iter: int) -> tuple[_Point, int]:
     """A stable equilibrium of ``g(q) - (1 - lam) r0 = 0`` near ``q`` (a snap-through's end, or
-    the way off an unstable branch): a descent on its energy ``E(q) - (1 - lam) r0 . q``. Where
-    the Hessian is indefinite, first downhill along a direction of negative curvature
-    (``_unstable_direction``); else a Newton step (shifted where not a descent direction) with an
-    Armijo search along the curve ``q + a dq + a^2/2 acc``, whose second-order term ``acc`` (the
+    the way off an unstable branch): a descent on its energy ``E(q) - (1 - lam) r0 . q``, Newton
+    steps (shifted where not a descent direction) with an Armijo search
+    along the curve ``q + a dq + a^2/2 acc``, whose second-order term ``acc`` (the
     geodesic acceleration: the Newton correction of the gradient's second directional derivative
     along ``dq``) keeps the stiff ribbon pieces from stretching as the step turns them, or along
-    the straight step where that does better. It hands over to the mixed-tangent corrector once
-    the update is below 10 um and shrinking, and takes its answer when it is stable."""
+    the straight step where that does better. Where it settles on a saddle it moves downhill along
+    a direction of negative curvature (``_unstable_direction``) and goes on. It hands over to the
+    mixed-tangent corrector once the update is below 10 um and shrinking, and takes its answer
+    when it is stable."""
     q = np.array(q, dtype=float)
     step, tried = np.inf, np.inf
     steps: list[float] = []
@@ -387,11 +388,6 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
         e0 -= (1.0 - lam) * float(r0 @ q)
         grad = grad - (1.0 - lam) * r0
         lu = _factor(hmat)
-        if lu is not None and (down := _unstable_direction(_Point(q, grad, lu, None, 0, 0.0, 0.0, hmat))) is not None:
-            moved = _downhill(energy, q, down)
-            if moved is not q:
-                q, step, tried = moved, np.inf, np.inf
-                continue
         dq = np.full(len(q), np.nan) if lu is None else np.asarray(lu.solve(-grad), dtype=np.float64)
         if not (np.all(np.isfinite(dq)) and float(grad @ dq) < 0):
             dq = _shifted_direction(hmat, grad, cache := TangentCache())
@@ -412,10 +408,14 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             if min(e_curve, e_line) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
                 break
             alpha *= 0.5
-        q = trial
+        q_old, q = q, trial
         steps.append(step)
         if _converged(steps, tol_mm):  # settled by the minimiser itself (the corrector could not)
-            return _Point(q, _stress(asm.data, asm.gather(q)), None, None, used, step, float(np.abs(grad).max())), used
+            down = _unstable_direction(_Point(q_old, grad, lu, None, 0, 0.0, 0.0, hmat))
+            if down is None:
+                return _Point(q, _stress(asm.data, asm.gather(q)), None, None, used, step,
+                              float(np.abs(grad).max())), used
+            q, steps, step, tried = _downhill(energy, q, down), [], np.inf, np.inf  # a saddle: off it
     raise DeviceError(f"static solve: no stable state found in {max_iter} Newton iterations of the energy "
                       f"search at load path {lam:.4f} (last step {step:.3g} mm)")
 
