@@ -36,7 +36,6 @@ from twin.statics.solver import (
     DofNumbering,
     StaticResult,
     TangentCache,
-    _newton_direction,
     point_mass_indices,
 )
 
@@ -176,25 +175,6 @@ def _converged(steps: list[float], tol_mm: float) -> bool:
     if steps[-1] < tol_mm or (len(steps) > 4 and max(steps[-4:]) < floor and steps[-1] >= min(steps[-4:-1])):
         return True
     return len(steps) >= 20 and max(steps[-10:]) < STALL_LOOSE_MM and min(steps[-10:]) > 0.5 * min(steps[-20:-10])
-
-
-def _plain_newton(asm: Assembler, q: NDArray[np.float64], nodes: NDArray[np.int64], tol_mm: float,
-                  max_iter: int, cache: TangentCache | None) -> tuple[NDArray[np.float64], int, float, float] | None:
-    """Full Newton steps from a nearby equilibrium; None as soon as one exceeds the first."""
-    steps: list[float] = []
-    for it in range(1, max_iter + 1):
-        _, grad, hmat = asm.terms(q)
-        dq = _newton_direction(hmat, grad, cache)
-        if not np.all(np.isfinite(dq)):
-            return None
-        step = float(np.abs(dq[nodes]).max()) if nodes.size else 0.0
-        if steps and step > steps[0]:  # not contracting (the later steps may wobble, never grow)
-            return None
-        q = q + dq
-        steps.append(step)
-        if _converged(steps, tol_mm):
-            return q, it, step, float(np.abs(grad).max())
-    return None
 
 
 #: load-path steps: a Newton corrector that has not converged in this many iterations, or whose
