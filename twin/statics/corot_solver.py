@@ -5,11 +5,11 @@ whose energy is geometrically exact in rotation (``twin.statics.corot``): a piec
 tilt without limit, only the strain inside it is linear. That lets the serpentine's legs twist out
 of plane under load, the mechanism that makes a real serpentine much softer at large deflection
 than any small-rotation model. Loads are potentials (gravity; Lorentz forces that follow the wire),
-so the equilibrium is a stationary point of one total energy, found by Newton's method with the
-exact Hessian (shifted towards positive definite where it is not): it does not depend on a time
-step. On one beam a flat start and a warm start along a load path agree within 0.01%; on the 2x2
-mesh different load paths can settle up to 1.7% apart (nearby equilibria of the legs'
-out-of-plane states; README).
+so the equilibrium is a stable stationary point of one total energy, followed along the load path
+by Newton's method with a mixed-integration-point tangent (``solve_static``): it does not depend on
+a time step. On one beam a flat start and a warm start agree within 1e-6; on the 2x2 mesh
+different load paths can settle up to 1.2% apart (neighbouring stable states of the legs'
+out-of-plane shapes; README).
 
 Node crossings: rows and columns are continuous through a node; at the crossing they share the
 position (``pin``, as the MuJoCo reference ties them with connect constraints) or position and
@@ -275,9 +275,9 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
         if new is None:
             dl *= 0.5
             continue
-        if (flips < MAX_FLIPS or l1 == 1.0) and _unstable_direction(new) is not None:
+        if (flips < MAX_FLIPS or l1 == 1.0) and (off := _escape(asm, r0, l1, new)) is not None:
             # the path has gone through a bifurcation onto an unstable branch: leave it downhill
-            new, used = _jump(asm, r0, l1, new.q, nodes, tol, JUMP_ITER)
+            new, used = _jump(asm, r0, l1, off, nodes, tol, JUMP_ITER)
             total, flips, dl = total + used, flips + 1, 0.5 * dl
         lam, point = l1, new
         if lam == 1.0:
@@ -294,7 +294,8 @@ def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
     """A direction of negative curvature of a solved point's tangent, or None when the tangent is
     positive definite (a stable equilibrium). The LU pivoted on the diagonal, so it is an LDL'
     factorisation and the negative pivots count the negative eigenvalues (Sylvester's law of
-    inertia); for the most negative pivot d_j, x = L'^-1 e_j gives x' H x = d_j < 0."""
+    inertia); the direction is the eigenvector of the most negative eigenvalue (shift-invert
+    Lanczos), or where that fails x = L'^-1 e_j for the most negative pivot d_j (x' H x = d_j)."""
     lu, hmat = point.lu, point.hmat
     if hmat is None:
         return None
@@ -310,29 +311,59 @@ def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
     j = int(np.argmin(d))
     if d[j] >= 0:
         return None
-    e = np.zeros(len(d))
+    try:  # the eigenvector of the most negative eigenvalue: shift-invert Lanczos below it
+        w, vec = spla.eigsh(hmat, k=1, sigma=min(-1e-2, 2 * float(d[j])), which="LM", tol=1e-6, maxiter=3000)
+        if w[0] < 0:
+            return np.asarray(vec[:, 0], dtype=np.float64)
+    except (spla.ArpackError, RuntimeError):
+        pass
+    e = np.zeros(len(d))  # else a (weaker) direction from the factorisation: U = D L', L' x = e_j
     e[j] = d[j]
-    x = spla.spsolve_triangular(u, e, lower=False)  # U = D L', so L' x = e_j
-    v = np.asarray(x, dtype=np.float64)[lu.perm_c]
+    v = np.asarray(spla.spsolve_triangular(u, e, lower=False), dtype=np.float64)[lu.perm_c]
     if not (np.all(np.isfinite(v)) and float(v @ (hmat @ v)) < 0):
         return None
     return v
 
 
-def _downhill(energy: Any, q: NDArray[np.float64], down: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The lowest energy along +-``down`` from ``q``: largest dof moves from 1e-5 (mm or rad),
-    doubling (a straight move turns stiff pieces, which costs energy to fourth order, so it must
-    start small); ``q`` itself when neither way goes down."""
-    scale = 1.0 / max(float(np.abs(down).max()), 1e-300)  # often a local mode of one leg: no node moves
-    best, e_best = q, energy(q)
+#: an unstable state from which the way downhill gains less than this (mN mm = 1e-15 J) counts as
+#: neutral, i.e. settled: such saddles are nearly flat modes (a leg turning at a pin-jointed node),
+#: and a descent would circle them for ever
+NEUTRAL_MN_MM = 1e-9
+
+
+def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, point: _Point) -> NDArray[np.float64] | None:
+    """The state downhill of an unstable equilibrium of the homotopy at ``lam``, or None when it
+    is stable or neutral. Downhill is along the curve ``q + a v + a^2/2 acc`` from the
+    negative-curvature direction ``v`` (``_unstable_direction``), ``acc`` its geodesic
+    acceleration (so the stiff pieces that ``v`` turns do not stretch); the largest dof moves
+    from 1e-5 (mm or rad) and doubles while the energy falls."""
+    down = _unstable_direction(point)
+    if down is None:
+        return None
+    energy = _homotopy_energy(asm, r0, lam)
+    v = down / max(float(np.abs(down).max()), 1e-300)  # often a local mode of one leg: no node moves
+    acc = np.zeros_like(v)
+    lu = point.lu if point.lu is not None else (_factor(point.hmat) if point.hmat is not None else None)
+    if lu is not None:
+        h = 1e-3
+        g2 = (asm.gradient(point.q + h * v) + asm.gradient(point.q - h * v) - 2.0 * asm.gradient(point.q)) / h**2
+        acc = np.asarray(lu.solve(-g2), dtype=np.float64)
+        if not np.all(np.isfinite(acc)):
+            acc = np.zeros_like(v)
+    e0 = energy(point.q)
+    best, e_best = point.q, e0
     for sign in (1.0, -1.0):
         for a in 1e-5 * 2.0 ** np.arange(20):
-            trial = q + sign * a * scale * down
+            trial = point.q + sign * a * v + 0.5 * a * a * acc
             e = energy(trial)
             if e >= e_best:
                 break
             best, e_best = trial, e
-    return best
+    return best if e_best < e0 - NEUTRAL_MN_MM else None
+
+
+def _homotopy_energy(asm: Assembler, r0: NDArray[np.float64], lam: float) -> Any:
+    return lambda x: asm.energy(x) - (1.0 - lam) * float(r0 @ x)
 
 
 def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], nodes: NDArray[np.int64],
@@ -351,9 +382,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
     step, tried = np.inf, np.inf
     steps: list[float] = []
 
-    def energy(x: NDArray[np.float64]) -> float:
-        return asm.energy(x) - (1.0 - lam) * float(r0 @ x)
-
+    energy = _homotopy_energy(asm, r0, lam)
     used = 0
     while used < max_iter:
         if step < 1e-2 and step < 0.25 * tried:
@@ -361,7 +390,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             start = _Point(q, _stress(asm.data, asm.gather(q)), None, None, 0, np.inf, np.inf)
             new, n = _corrector(asm, r0, lam, start, nodes, tol_mm)
             used += n
-            if new is not None and _unstable_direction(new) is None:
+            if new is not None and _escape(asm, r0, lam, new) is None:
                 return new, used
         used += 1
         e0, grad, hmat = asm.terms(q)
@@ -379,7 +408,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
         if not np.all(np.isfinite(acc)):
             acc = np.zeros_like(q)
         slope = float(grad @ dq)
-        step = float(np.abs(dq[nodes]).max()) if nodes.size else float(np.abs(dq).max())
+        step = float(np.abs(dq).max())  # every dof (mm or rad): a damped descent can leave the nodes settled first
         alpha, trial = 1.0, q
         for _ in range(40):  # the curve, or the straight step where it does better (far from the answer)
             curve, line = q + alpha * dq + 0.5 * alpha**2 * acc, q + alpha * dq
@@ -388,14 +417,14 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             if min(e_curve, e_line) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
                 break
             alpha *= 0.5
-        q_old, q = q, trial
+        q = trial
         steps.append(step)
         if _converged(steps, tol_mm):  # settled by the minimiser itself (the corrector could not)
-            down = _unstable_direction(_Point(q_old, grad, lu, None, 0, 0.0, 0.0, hmat))
-            if down is None:
+            off = _escape(asm, r0, lam, _Point(q, grad, lu, None, 0, 0.0, 0.0, hmat))  # the tangent before the step
+            if off is None:
                 return _Point(q, _stress(asm.data, asm.gather(q)), None, None, used, step,
                               float(np.abs(grad).max())), used
-            q, steps, step, tried = _downhill(energy, q, down), [], np.inf, np.inf  # a saddle: off it
+            q, steps, step, tried = off, [], np.inf, np.inf  # a saddle: off it, and on
     raise DeviceError(f"static solve: no stable state found in {max_iter} Newton iterations of the energy "
                       f"search at load path {lam:.4f} (last step {step:.3g} mm)")
 
