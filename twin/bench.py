@@ -48,7 +48,7 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
 
 
 def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
-    """Superelement medians; with ``corot`` also the corotational model's (4x4, 3 drives)."""
+    """Superelement medians; with ``corot`` also the corotational model's (4x4, 7 drives)."""
     rng = np.random.default_rng(0)
     f4, w4 = _times("4x4", repeats, rng)
     f8, w8 = _times("8x8", max(5, repeats // 3), rng)
@@ -61,7 +61,7 @@ def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
         "ratio_8x8_over_4x4_flat": f8 / f4,
     }
     if corot:
-        f4c, w4c = _times("4x4", 3, rng, corot=True)
+        f4c, w4c = _times("4x4", 7, rng, corot=True)
         out.update({"settle_warm_4x4_corot_s": w4c, "settle_flat_4x4_corot_s": f4c,
                     "corot_over_superelement_warm_4x4": w4c / w4})
     emit_figures(out, json_out)

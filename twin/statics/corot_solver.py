@@ -210,6 +210,16 @@ class _Point:
     hmat: sp.csc_matrix | None = None
 
 
+def _quadratic_done(steps: list[float], tol_mm: float) -> bool:
+    """Whether the update after the last one would be below ``tol_mm``, at the rate of the last
+    two (``s3 ~ s2^2 / s1``: conservative, the mixed tangent converges faster than linearly but
+    not quite quadratically), where they clearly converge (the last below a tenth of the one
+    before): it saves the confirming iteration."""
+    if len(steps) < 2 or not 0.0 < steps[-1] < 0.1 * steps[-2]:
+        return False
+    return steps[-1] ** 2 / steps[-2] < tol_mm
+
+
 def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Point, nodes: NDArray[np.int64],
                tol_mm: float) -> tuple[_Point | None, int]:
     """Newton with the mixed tangent on ``g(q) - (1 - lam) r0 = 0``; (None, iterations) when it
@@ -231,7 +241,7 @@ def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Poin
         sig = np.einsum("hij,hj->hi", k, d + np.einsum("hij,hj->hi", jac, asm.gather(dq)))
         q = q + dq
         steps.append(step)
-        if _converged(steps, tol_mm):
+        if _converged(steps, tol_mm) or (tol_mm < PATH_TOL_MM and _quadratic_done(steps, tol_mm)):
             return _Point(q, sig, lu, jac, it, step, float(np.abs(grad).max()), hmat), it
     return None, CORRECTOR_ITER
 
@@ -455,7 +465,8 @@ def solve_static(
     displacement tangent needs dozens with a line search.
 
     Stops when the largest Newton update of any node translation is below ``tol_mm`` (default
-    0.1 nm), or below ``max(10 tol_mm, STALL_MM)`` (0.1 um) for four updates that no longer shrink
+    0.1 nm), or when the rate of the last two puts the next below it (``_quadratic_done``), or
+    below ``max(10 tol_mm, STALL_MM)`` (0.1 um) for four updates that no longer shrink
     (the round-off floor), or below ``STALL_LOOSE_MM`` (1 um) for ten updates that made no
     progress; ``step_mm`` of the result says which. ``iterations`` counts every Newton iteration
     of the path. ``cache`` keeps the last tangent of a solve: when the next one starts from that
