@@ -260,7 +260,9 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
     of the path (``_jump``), as the device would jump to a stable state and settle there.
     ``known``: the last tangent at ``q0`` from the solve that ended there, which makes the first
     predictor a chord step instead of a bare start.
-    Returns (the end point, Newton iterations spent, snap-throughs).
+    Every solved point is checked for stability (``_escape``); from an unstable one (the path
+    went through a bifurcation) the solve goes downhill to a stable state (``_jump``) and on.
+    Returns (the end point, Newton iterations spent, snap-throughs and unstable branches left).
     """
     r0 = asm.gradient(q0)
     point = _Point(q0, _stress(asm.data, asm.gather(q0)), None, None, 0, np.inf, float(np.abs(r0).max()))
@@ -336,8 +338,8 @@ def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
 
 
 #: an unstable state from which the way downhill gains less than this (mN mm = 1e-15 J) counts as
-#: neutral, i.e. settled: such saddles are nearly flat modes (a leg turning at a pin-jointed node),
-#: and a descent would circle them for ever
+#: neutral, i.e. settled: such saddles are nearly flat modes, and a descent would circle them for
+#: ever (seen on the 2x2 scenario: gains of 1e-14 to 1e-10 mN mm, again and again)
 NEUTRAL_MN_MM = 1e-9
 
 
@@ -459,7 +461,9 @@ def solve_static(
     (``q0`` None) all loads, gravity included, grow together from zero, FLAT_FIRST_STEP of them
     first (``_follow``). So the answer is a defined one where the legs' out-of-plane states have
     several equilibria: the state reached when the loads change slowly along that path, with a
-    snap-through to the neighbouring stable state where the path has a limit point. Each step is
+    snap-through to the neighbouring stable state where the path has a limit point, and always a
+    stable (or neutral) one: where the path goes through a bifurcation onto an unstable branch
+    the solve leaves it downhill (the inertia of every solved point's LDL'). Each step is
     corrected by Newton's method with the mixed tangent (piece stresses extrapolated linearly,
     ``twin.statics.corot._piece_terms``), which converges in a few iterations where the
     displacement tangent needs dozens with a line search.
