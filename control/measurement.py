@@ -59,11 +59,13 @@ def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, 
     frames of the flat state and averages them into the reference (its noise would otherwise bias
     every later measurement of a node the same way), and returns ``measure(frame)`` built on
     ``control.vision``: node displacements (mm) along the sample normal; nodes that are not found,
-    found twice, hidden or inconsistent between the views come back invalid."""
+    found twice, hidden or inconsistent between the views come back invalid. The measure tracks:
+    each node is searched within ``track_mm`` of its last valid position first (the flat one at
+    the start and after a loss), then over the whole range where it is lost there."""
     try:
         from control.vision.calibration import load_calibration
         from control.vision.collect import average_images
-        from control.vision.measure import make_reference, measure
+        from control.vision.measure import Measurement, make_reference, measure
     except ImportError as exc:
         raise ConfigError(
             f"measurement.source = 'vision' needs control.vision ({exc}); use measurement.source = 'truth'"
@@ -76,8 +78,21 @@ def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, 
     ref = make_reference(average_images([f.left for f in flats]), average_images([f.right for f in flats]),
                          cal, sample)
 
+    k = len(ref.xyz_mm)
+    prior = Measurement(np.zeros(k), ref.xyz_mm.copy(), np.ones(k, dtype=bool), np.zeros(k),
+                        np.zeros((k, 2)), np.zeros((k, 2)), ("",) * k)
+
     def _measure(frame: Frame) -> ReadingLike:
-        m = measure(frame.left, frame.right, cal, ref, sample)
-        return Reading(np.asarray(m.dz_mm, dtype=float), np.asarray(m.valid, dtype=bool))
+        # each node is searched within track_mm of its last valid position first (the flat one at
+        # the start): a second marker-like feature millimetres away cannot then pair into a second
+        # consistent match; a node lost there is searched over the whole range once more
+        m = measure(frame.left, frame.right, cal, ref, sample, previous=prior)
+        dz, xyz, valid = np.array(m.dz_mm, dtype=float), np.array(m.xyz_mm, dtype=float), np.array(m.valid)
+        if not valid.all():
+            full = measure(frame.left, frame.right, cal, ref, sample)
+            take = ~valid & np.asarray(full.valid)
+            dz[take], xyz[take], valid[take] = full.dz_mm[take], full.xyz_mm[take], True
+        prior.xyz_mm[:] = np.where(valid[:, None], xyz, ref.xyz_mm)  # a lost node: back to its flat place
+        return Reading(dz, valid)
 
     return _measure

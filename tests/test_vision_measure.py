@@ -215,6 +215,43 @@ def test_device_twin_frames_amid_the_rods() -> None:
     assert np.sqrt(np.mean((m.dz_mm - frame.truth_dz_mm) ** 2)) < 0.005
 
 
+def test_a_second_consistent_pairing_is_ruled_out_by_tracking_on_the_2x2_twin(tmp_path) -> None:
+    """On the 2x2 scenario's twin near flat, a left and a right match of different features can
+    pair into a second consistent height 3.5 mm away, so the full-range search flags a node
+    'found twice' in some noise realisations (in the scenario runs: n1_1 or n1_0 in most frames,
+    and the experiment loop stalled at 6.2%). The loop's measure
+    (``control.measurement.vision_measure``) searches each node within track_mm of its last valid
+    position and counts only pairings inside that range: every node is measured."""
+    from pathlib import Path
+
+    from control import plants
+    from control.measurement import vision_measure
+    from control.scenario import load_scenario
+    from control.vision.calibration import load_calibration
+
+    scn = load_scenario(Path("scenarios/2x2_nonlinear_corot.toml"),
+                        {"measurement.source": "vision", "sim.model": "superelement"})
+    s = get_sample(scn.sample)
+    plant = plants.open_plant(scn, "twin")
+    try:
+        path = plants.calibration_for(scn, "twin", tmp_path)
+        cal = load_calibration(path)
+        loop_measure = vision_measure(plant, s, path)  # resets, references the flat state
+        plant.reset()
+        flats = [plant.capture() for _ in range(4)]
+        ref = make_reference(average_images([f.left for f in flats]), average_images([f.right for f in flats]), cal, s)
+        for volts in (np.zeros(s.n_ports), np.r_[0.0, 0.05, np.zeros(6)], np.r_[2.0, 0, 0, 2.0, 0, 0, 0, 0]):
+            plant.apply(volts)
+            frame = plant.capture()
+            untracked = measure(frame.left, frame.right, cal, ref, s)
+            reading = loop_measure(frame)
+            assert reading.valid.all(), volts
+            assert np.abs(reading.dz_mm - frame.truth_dz_mm).max() < 0.1, volts  # noise: ~0.03-0.06 mm here
+            assert untracked.n_valid >= s.n_nodes - 1  # (untracked, a node may come back 'found twice')
+    finally:
+        plant.close()
+
+
 # ----- the 441-point surface ---------------------------------------------------------------------
 
 

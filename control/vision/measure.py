@@ -199,7 +199,11 @@ def measure(
         q = to_sample(ref.frame_rot, ref.frame_origin_mm, pts)
         node = np.array([i for i, _, _ in pairs])
         shift = np.linalg.norm(q[:, :2] - ref.xyz_mm[node, :2], axis=1)
-        good = (err <= prm.max_residual_px) & (shift <= prm.max_inplane_frac * pitch)
+        centre, half = _window(ref, prm, previous)
+        # a left and a right match of different features can still triangulate consistently, at
+        # another height: only pairings inside the searched range count
+        inside = np.abs(q[:, 2] - centre[node, 2]) <= 1.05 * half[node]
+        good = (err <= prm.max_residual_px) & (shift <= prm.max_inplane_frac * pitch) & inside
         good = _drop_claimed(node, lp, rp, good, q[:, 2], shift, 0.25 * pitch)
         for i in range(k):
             if reasons[i]:
@@ -335,16 +339,22 @@ def _check_images(left: Image, right: Image, cal: StereoCalibration) -> tuple[Gr
     return to_gray(left), to_gray(right)
 
 
-def _segments(
-    cal: StereoCalibration, ref: Reference, prm: MeasureParams, previous: Measurement | None
-) -> list[list[tuple[F64, F64]]]:
-    """Per view, per node: the image (p0, p1) px of the node's normal line over the search range."""
+def _window(ref: Reference, prm: MeasureParams, previous: Measurement | None) -> tuple[F64, F64]:
+    """Per node: the centre (K, 3) mm of its search along the normal and its half range (K,) mm."""
     centre = ref.xyz_mm.copy()
     half = np.full(len(centre), prm.dz_range_mm)
     if previous is not None and len(previous.valid) == len(centre):
         use = previous.valid
         centre[use] = previous.xyz_mm[use]
         half[use] = prm.track_mm
+    return centre, half
+
+
+def _segments(
+    cal: StereoCalibration, ref: Reference, prm: MeasureParams, previous: Measurement | None
+) -> list[list[tuple[F64, F64]]]:
+    """Per view, per node: the image (p0, p1) px of the node's normal line over the search range."""
+    centre, half = _window(ref, prm, previous)
     ends = []
     for sign in (-1.0, 1.0):
         q = centre + np.column_stack([np.zeros((len(centre), 2)), sign * half])
