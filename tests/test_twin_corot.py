@@ -170,6 +170,7 @@ def test_solve_ends_on_a_stable_equilibrium_the_same_from_flat_and_from_rest():
     target = build_network(s).current_matrix @ np.array([1.5, 0, 0, 0, 1.5, 0, 0, 0])
     rest = solve_static(red, np.zeros(len(s.beams))).q
     flat, warm = solve_static(red, target), solve_static(red, target, rest)
+    assert np.array_equal(solve_static(red, target).q, flat.q)  # deterministic, detours included
     for q in (flat.q, warm.q):
         _, _, h = Assembler(red, red.pieces.data(target)).terms(q)
         assert _unstable_direction(_Point(q, q, None, None, 0, 0.0, 0.0, h.tocsc())) is None

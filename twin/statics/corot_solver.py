@@ -307,7 +307,8 @@ def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
     positive definite (a stable equilibrium). The LU pivoted on the diagonal, so it is an LDL'
     factorisation and the negative pivots count the negative eigenvalues (Sylvester's law of
     inertia); the direction is the eigenvector of the most negative eigenvalue (shift-invert
-    Lanczos), or where that fails x = L'^-1 e_j for the most negative pivot d_j (x' H x = d_j)."""
+    Lanczos started from x = L'^-1 e_j for the most negative pivot d_j, x' H x = d_j), or x itself
+    where that fails."""
     lu, hmat = point.lu, point.hmat
     if hmat is None:
         return None
@@ -323,17 +324,19 @@ def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
     j = int(np.argmin(d))
     if d[j] >= 0:
         return None
-    try:  # the eigenvector of the most negative eigenvalue: shift-invert Lanczos below it
-        w, vec = spla.eigsh(hmat, k=1, sigma=min(-1e-2, 2 * float(d[j])), which="LM", tol=1e-6, maxiter=3000)
-        if w[0] < 0:
-            return np.asarray(vec[:, 0], dtype=np.float64)
-    except (spla.ArpackError, RuntimeError):
-        pass
-    e = np.zeros(len(d))  # else a (weaker) direction from the factorisation: U = D L', L' x = e_j
+    e = np.zeros(len(d))  # a direction from the factorisation: U = D L', L' x = e_j
     e[j] = d[j]
     v = np.asarray(spla.spsolve_triangular(u, e, lower=False), dtype=np.float64)[lu.perm_c]
     if not (np.all(np.isfinite(v)) and float(v @ (hmat @ v)) < 0):
         return None
+    try:  # sharpened to the eigenvector of the most negative eigenvalue: shift-invert Lanczos below
+        # it, started from that direction (ARPACK's default start is random: answers must repeat)
+        w, vec = spla.eigsh(hmat, k=1, sigma=min(-1e-2, 2 * float(d[j])), which="LM", tol=1e-6, maxiter=3000,
+                            v0=v / np.linalg.norm(v))
+        if w[0] < 0:
+            return np.asarray(vec[:, 0], dtype=np.float64)
+    except (spla.ArpackError, RuntimeError):
+        pass
     return v
 
 
