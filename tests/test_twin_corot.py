@@ -163,7 +163,7 @@ def test_solve_ends_on_a_stable_equilibrium_the_same_from_flat_and_from_rest():
     out-of-plane states; Newton alone would follow the branch that turns unstable (3 negative
     eigenvalues at its end). The solve leaves such branches downhill, so its answer is a minimum."""
     from twin.actuation.network import build_network
-    from twin.statics.corot_solver import _Point, _unstable_direction
+    from twin.statics.corot_solver import _unstable_direction
 
     s = get_sample("2x2-nonlinear")
     red = build_corot(s, FieldSpec())
@@ -173,7 +173,7 @@ def test_solve_ends_on_a_stable_equilibrium_the_same_from_flat_and_from_rest():
     assert np.array_equal(solve_static(red, target).q, flat.q)  # deterministic, detours included
     for q in (flat.q, warm.q):
         _, _, h = Assembler(red, red.pieces.data(target)).terms(q)
-        assert _unstable_direction(_Point(q, q, None, None, 0, 0.0, 0.0, h.tocsc())) is None
+        assert _unstable_direction(h.tocsc()) is None
         w = spla.eigsh(h, k=2, sigma=-1e-2, which="LM", return_eigenvectors=False, tol=1e-8, maxiter=20000)
         assert w.min() > 0
     z = red.node_dof[:, 2]

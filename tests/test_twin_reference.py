@@ -121,7 +121,7 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_me
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.2% apart along different load "
+@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.05% apart along different load "
                                        "paths at 3 V (README)")
 def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
     from twin.fidelity import path_spread

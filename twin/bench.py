@@ -17,7 +17,9 @@ from twin.statics.solver import TangentCache, build_reduced
 from twin.statics.solver import solve_static as superelement_solve
 
 
-def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = False) -> tuple[float, float]:
+def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = False) -> tuple[
+        float, float, dict[str, list[int]]]:
+    """Medians of the flat and warm settle times (s) and the Newton iterations of every settle."""
     sample = get_sample(name)
     red: Any
     solve_static: Any
@@ -32,6 +34,7 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
         asm.energy(np.zeros(red.n_dof))
     net = build_network(sample)
     flat, warm = [], []
+    iterations: dict[str, list[int]] = {"flat": [], "warm": []}
     for _ in range(repeats):
         cache = TangentCache()  # as a twin backend keeps it between settles
         v = rng.uniform(0.0, 4.0, sample.n_ports)
@@ -40,18 +43,19 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
         t0 = time.perf_counter()
         res = solve_static(red, i, cache=cache)
         flat.append(time.perf_counter() - t0)
+        iterations["flat"].append(res.iterations)
         dv = rng.uniform(-0.1, 0.1, sample.n_ports)  # a small voltage change
         t0 = time.perf_counter()
-        solve_static(red, i + net.current_matrix @ dv, res.q, cache=cache)
+        iterations["warm"].append(solve_static(red, i + net.current_matrix @ dv, res.q, cache=cache).iterations)
         warm.append(time.perf_counter() - t0)
-    return statistics.median(flat), statistics.median(warm)
+    return statistics.median(flat), statistics.median(warm), iterations
 
 
 def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
     """Superelement medians; with ``corot`` also the corotational model's (4x4, 7 drives)."""
     rng = np.random.default_rng(0)
-    f4, w4 = _times("4x4", repeats, rng)
-    f8, w8 = _times("8x8", max(5, repeats // 3), rng)
+    f4, w4, _ = _times("4x4", repeats, rng)
+    f8, w8, _ = _times("8x8", max(5, repeats // 3), rng)
     out = {
         "settle_warm_4x4_s": w4,
         "settle_flat_4x4_s": f4,
@@ -61,9 +65,13 @@ def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
         "ratio_8x8_over_4x4_flat": f8 / f4,
     }
     if corot:
-        f4c, w4c = _times("4x4", 7, rng, corot=True)
+        f4c, w4c, its = _times("4x4", 7, rng, corot=True)
         out.update({"settle_warm_4x4_corot_s": w4c, "settle_flat_4x4_corot_s": f4c,
-                    "corot_over_superelement_warm_4x4": w4c / w4})
+                    "corot_over_superelement_warm_4x4": w4c / w4,
+                    "newton_iterations_warm_4x4_corot_min": min(its["warm"]),
+                    "newton_iterations_warm_4x4_corot_max": max(its["warm"]),
+                    "newton_iterations_flat_4x4_corot_min": min(its["flat"]),
+                    "newton_iterations_flat_4x4_corot_max": max(its["flat"])})
     emit_figures(out, json_out)
     return 0
 

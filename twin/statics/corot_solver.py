@@ -8,7 +8,7 @@ than any small-rotation model. Loads are potentials (gravity; Lorentz forces tha
 so the equilibrium is a stable stationary point of one total energy, followed along the load path
 by Newton's method with a mixed-integration-point tangent (``solve_static``): it does not depend on
 a time step. On one beam a flat start and a warm start agree within 1e-6; on the 2x2 mesh
-different load paths can settle up to 1.2% apart (neighbouring stable states of the legs'
+different load paths can settle about 1% apart (neighbouring stable states of the legs'
 out-of-plane shapes; README).
 
 Node crossings: rows and columns are continuous through a node; at the crossing they share the
@@ -247,7 +247,7 @@ def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Poin
 
 
 def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], tol_mm: float, max_iter: int,
-            first_step: float, known: _Point | None = None) -> tuple[_Point, int, int]:
+            first_step: float, known: _Point | None = None) -> tuple[_Point, int]:
     """Follow the equilibrium from ``q0`` to the loads of ``asm`` along the Newton homotopy
     ``g(q) - (1 - lam) g(q0) = 0``, lam from 0 to 1 (``q0`` solves it at lam = 0: from an
     equilibrium under other loads it is the quasi-static path as those loads change into these;
@@ -262,7 +262,7 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
     predictor a chord step instead of a bare start.
     Every solved point is checked for stability (``_escape``); from an unstable one (the path
     went through a bifurcation) the solve goes downhill to a stable state (``_jump``) and on.
-    Returns (the end point, Newton iterations spent, snap-throughs and unstable branches left).
+    Returns the end point and the Newton iterations spent.
     """
     r0 = asm.gradient(q0)
     point = _Point(q0, _stress(asm.data, asm.gather(q0)), None, None, 0, np.inf, float(np.abs(r0).max()))
@@ -283,17 +283,18 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
         total += used
         if new is None and dl * 0.5 < MIN_STEP:  # a limit point: snap through and settle
             end, used = _jump(asm, r0, 1.0, point.q, nodes, tol_mm, JUMP_ITER)
-            return end, total + used, 1
+            return end, total + used
         if new is None:
             dl *= 0.5
             continue
-        if (flips < MAX_FLIPS or l1 == 1.0) and (off := _escape(asm, r0, l1, new)) is not None:
+        if (flips < MAX_FLIPS or l1 == 1.0) and new.hmat is not None and (
+                off := _escape(asm, r0, l1, new.q, new.hmat, new.lu)) is not None:
             # the path has gone through a bifurcation onto an unstable branch: leave it downhill
             new, used = _jump(asm, r0, l1, off, nodes, tol, JUMP_ITER)
             total, flips, dl = total + used, flips + 1, 0.5 * dl
         lam, point = l1, new
         if lam == 1.0:
-            return point, total, flips
+            return point, total
         dl = min(1.0, 2.0 * dl) if used <= 3 else (0.7 * dl if used >= 6 else dl)
     raise DeviceError(f"static solve: no equilibrium reached in {total} Newton iterations (load path at {lam:.4f})")
 
@@ -302,16 +303,13 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
 MAX_FLIPS = 8
 
 
-def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
-    """A direction of negative curvature of a solved point's tangent, or None when the tangent is
-    positive definite (a stable equilibrium). The LU pivoted on the diagonal, so it is an LDL'
-    factorisation and the negative pivots count the negative eigenvalues (Sylvester's law of
+def _unstable_direction(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> NDArray[np.float64] | None:
+    """A direction of negative curvature of the tangent ``hmat`` (``lu`` its factorisation, if
+    known), or None when it is positive definite (a stable equilibrium). The LU pivoted on the
+    diagonal, so it is an LDL' factorisation and the negative pivots count the negative eigenvalues (Sylvester's law of
     inertia); the direction is the eigenvector of the most negative eigenvalue (shift-invert
     Lanczos started from x = L'^-1 e_j for the most negative pivot d_j, x' H x = d_j), or x itself
     where that fails."""
-    lu, hmat = point.lu, point.hmat
-    if hmat is None:
-        return None
     if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):  # pivoted off the diagonal: LDL' anew
         try:
             lu = spla.splu(hmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
@@ -346,35 +344,43 @@ def _unstable_direction(point: _Point) -> NDArray[np.float64] | None:
 NEUTRAL_MN_MM = 1e-9
 
 
-def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, point: _Point) -> NDArray[np.float64] | None:
-    """The state downhill of an unstable equilibrium of the homotopy at ``lam``, or None when it
-    is stable or neutral. Downhill is along the curve ``q + a v + a^2/2 acc`` from the
+def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], hmat: sp.csc_matrix,
+            lu: spla.SuperLU | None) -> NDArray[np.float64] | None:
+    """The state downhill of an unstable equilibrium ``q`` of the homotopy at ``lam`` (``hmat``
+    its tangent, ``lu`` the tangent's LU if known), or None when it is stable or neutral.
+    Downhill is along the curve ``q + a v + a^2/2 acc`` from the
     negative-curvature direction ``v`` (``_unstable_direction``), ``acc`` its geodesic
     acceleration (so the stiff pieces that ``v`` turns do not stretch); the largest dof moves
     from 1e-5 (mm or rad) and doubles while the energy falls."""
-    down = _unstable_direction(point)
+    down = _unstable_direction(hmat, lu)
     if down is None:
         return None
     energy = _homotopy_energy(asm, r0, lam)
     v = down / max(float(np.abs(down).max()), 1e-300)  # often a local mode of one leg: no node moves
-    acc = np.zeros_like(v)
-    lu = point.lu if point.lu is not None else (_factor(point.hmat) if point.hmat is not None else None)
-    if lu is not None:
-        h = 1e-3
-        g2 = (asm.gradient(point.q + h * v) + asm.gradient(point.q - h * v) - 2.0 * asm.gradient(point.q)) / h**2
-        acc = np.asarray(lu.solve(-g2), dtype=np.float64)
-        if not np.all(np.isfinite(acc)):
-            acc = np.zeros_like(v)
-    e0 = energy(point.q)
-    best, e_best = point.q, e0
+    lu = lu if lu is not None else _factor(hmat)
+    acc = np.zeros_like(v) if lu is None else _geodesic_acceleration(asm, q, v, lu, 1e-3)
+    e0 = energy(q)
+    best, e_best = q, e0
     for sign in (1.0, -1.0):
         for a in 1e-5 * 2.0 ** np.arange(20):
-            trial = point.q + sign * a * v + 0.5 * a * a * acc
+            trial = q + sign * a * v + 0.5 * a * a * acc
             e = energy(trial)
             if e >= e_best:
                 break
             best, e_best = trial, e
     return best if e_best < e0 - NEUTRAL_MN_MM else None
+
+
+def _geodesic_acceleration(asm: Assembler, q: NDArray[np.float64], v: NDArray[np.float64], lu: spla.SuperLU,
+                           max_move: float) -> NDArray[np.float64]:
+    """The second-order term of the curve ``q + a v + a^2/2 acc`` along which the gradient stays
+    linear to second order: ``acc = -H^-1 (d^2 g / da^2)``, central differences over a step that
+    moves no dof by more than ``max_move`` (mm or rad) (zero where the solve fails). It keeps the stiff pieces that a
+    straight move along ``v`` would turn from stretching."""
+    h = min(1.0, max_move / max(float(np.abs(v).max()), 1e-300))
+    g2 = (asm.gradient(q + h * v) + asm.gradient(q - h * v) - 2.0 * asm.gradient(q)) / h**2
+    acc = np.asarray(lu.solve(-g2), dtype=np.float64)
+    return acc if np.all(np.isfinite(acc)) else np.zeros_like(q)
 
 
 def _homotopy_energy(asm: Assembler, r0: NDArray[np.float64], lam: float) -> Any:
@@ -405,7 +411,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             start = _Point(q, _stress(asm.data, asm.gather(q)), None, None, 0, np.inf, np.inf)
             new, n = _corrector(asm, r0, lam, start, nodes, tol_mm)
             used += n
-            if new is not None and _escape(asm, r0, lam, new) is None:
+            if new is not None and new.hmat is not None and _escape(asm, r0, lam, new.q, new.hmat, new.lu) is None:
                 return new, used
         used += 1
         e0, grad, hmat = asm.terms(q)
@@ -417,11 +423,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             dq = _shifted_direction(hmat, grad, cache := TangentCache())
             lu = cache.lu
         assert lu is not None
-        h = min(1.0, 1e-2 / max(float(np.abs(dq).max()), 1e-300))
-        g2 = (asm.gradient(q + h * dq) + asm.gradient(q - h * dq) - 2.0 * (grad + (1.0 - lam) * r0)) / h**2
-        acc = np.asarray(lu.solve(-g2), dtype=np.float64)
-        if not np.all(np.isfinite(acc)):
-            acc = np.zeros_like(q)
+        acc = _geodesic_acceleration(asm, q, dq, lu, 1e-2)
         slope = float(grad @ dq)
         step = float(np.abs(dq).max())  # every dof (mm or rad): a damped descent can leave the nodes settled first
         alpha, trial = 1.0, q
@@ -435,7 +437,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
         q = trial
         steps.append(step)
         if _converged(steps, tol_mm):  # settled by the minimiser itself (the corrector could not)
-            off = _escape(asm, r0, lam, _Point(q, grad, lu, None, 0, 0.0, 0.0, hmat))  # the tangent before the step
+            off = _escape(asm, r0, lam, q, hmat, lu)  # the tangent before the step
             if off is None:
                 return _Point(q, _stress(asm.data, asm.gather(q)), None, None, used, step,
                               float(np.abs(grad).max())), used
@@ -485,7 +487,7 @@ def solve_static(
     if cache is not None and cache.lu is not None and cache.q is not None and q0 is not None and (
             cache.q.shape == start.shape and np.array_equal(cache.q, start)):
         known = _Point(start, cache.extra["sig"], cache.lu, cache.extra["jac"], 0, np.inf, np.inf)
-    end, used, _ = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first, known)
+    end, used = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first, known)
     if cache is not None and end.jac is not None:
         cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), {"sig": end.sig, "jac": end.jac}
     return StaticResult(end.q, used, end.step, end.residual)
