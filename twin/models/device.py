@@ -93,6 +93,21 @@ def _piece(name: str, pts: list[NDArray[np.float64]], bidx: list[NDArray[np.int6
     return RodPiece(name, np.c_[xy, np.zeros(len(xy))], np.concatenate(bidx), np.concatenate(frac), p0, p1)
 
 
+def _rod_frame(points: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The quaternion (w, x, y, z) of a frame turned about z so that its x axis runs along the
+    rod's first edge, and the rod's points in that frame.
+
+    MuJoCo derives a rod's first material frame from the body that holds it: with the body axes
+    of the world, a rod along x gets its first director along y (the box's width in the plane, as
+    it should be) but a rod along y gets it along z, i.e. a column's ribbon stood on its edge,
+    455x too stiff out of plane ((w/t)^2). In this frame every rod starts like a row."""
+    t = points[1] - points[0]
+    ang = float(np.arctan2(t[1], t[0]))
+    c, s = np.cos(ang), np.sin(ang)
+    local = np.c_[c * points[:, 0] + s * points[:, 1], -s * points[:, 0] + c * points[:, 1], points[:, 2]]
+    return np.array([np.cos(ang / 2), 0.0, 0.0, np.sin(ang / 2)]), local
+
+
 def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), timestep_ms: float = 0.1,
                damping: float = 0.0, gravity: bool = True,
                only_chains: tuple[str, ...] | None = None, mass_scale: float = 1.0) -> tuple[str, list[RodPiece]]:
@@ -121,15 +136,18 @@ def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), ti
         pins = ([0, 1] if rod.pinned_start else []) + ([n - 2, n - 1] if rod.pinned_end else [])
         pin = f'<pin id="{" ".join(map(str, pins))}"/>' if pins else ""
         mass = lam * length * mass_scale
+        quat, local = _rod_frame(rod.points)
+        parts.append(f'<body name="{rod.name}_frame" quat="{" ".join(f"{v:.12g}" for v in quat)}">')
         parts.append(
             f'<flexcomp name="{rod.name}" type="direct" dim="1" rgba="0.85 0.6 0.2 1" mass="{mass:.9g}" '
-            f'point="{" ".join(f"{v:.6f}" for v in rod.points.ravel())}" '
+            f'point="{" ".join(f"{v:.6f}" for v in local.ravel())}" '
             f'element="{" ".join(f"{i} {i + 1}" for i in range(n - 1))}">'
             '<edge equality="true"/>'
             f'<elasticity young="{pi.young_gpa * 1e6:.9g}" poisson="{pi.poisson}" section="box" '
             f'sectionsize="{hw:.6g} {ht:.6g}" damping="{damping}"/>'
             f'<contact contype="0" conaffinity="0"/>{pin}</flexcomp>'
         )
+        parts.append("</body>")
     parts.append("</worldbody>")
     eq = []
     for _, row_b, col_b in nodes_on_rods(sample, rods):

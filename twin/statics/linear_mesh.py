@@ -1,0 +1,94 @@
+"""The small-load limit of a whole mesh by direct linear frame elements: an independent reference.
+
+Every row and column is the fine reference's rod (``twin.models.device.rod_pieces``: the same
+serpentine centre line, one straight Euler-Bernoulli frame element per rod edge, box section of
+the polyimide ribbon; ``twin.statics.frame``), assembled as it stands, with no condensation and
+none of the fast models' dof numbering: ports clamped (all six dofs of a rod's end vertex),
+crossings tied in translation (``pin``, as the MuJoCo reference's ``connect``) or in translation
+and rotation (``rigid``). The loads are the Lorentz forces ``I dl x B`` on the flat rods (and
+gravity, optionally), lumped on the vertices as the MuJoCo reference applies them. ``K u = f``
+then gives the node heights that any model of this device must approach as the currents go to
+zero (``tests/test_twin_linear_mesh.py`` holds the superelements, the corotational model and
+the MuJoCo rods to it).
+
+Units: mm, mN, mA, T.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from control.errors import ConfigError
+from twin.actuation.field import FieldSpec, field_at
+from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
+from twin.models.device import nodes_on_rods, rod_pieces
+from twin.samples import Sample
+from twin.statics.frame import chain_stiffness
+from twin.statics.superelement import GRAVITY_MM_MS2, line_mass_mg_per_mm, section_of
+
+
+def linear_node_dz_mm(sample: Sample, beam_current_ma: NDArray[np.float64], field_spec: FieldSpec | None = None,
+                      *, ds_mm: float = 0.1, node_joint: str = "pin", gravity: bool = False) -> NDArray[np.float64]:
+    """Node heights (mm, ``sample.node_names`` order) of the linear mesh under the beam currents
+    (mA, ``sample.beams`` order) in the field (default: ``FieldSpec()``) and, with ``gravity``,
+    its weight."""
+    field_spec = FieldSpec() if field_spec is None else field_spec
+    if node_joint not in ("pin", "rigid"):
+        raise ConfigError(f"node_joint must be 'pin' or 'rigid', got {node_joint!r}")
+    rods = rod_pieces(sample, ds_mm)
+    sec = section_of(sample)
+    offset = np.cumsum([0] + [6 * len(r.points) for r in rods])
+    n = int(offset[-1])
+    rows, cols, vals = [], [], []
+    for rod, o in zip(rods, offset, strict=False):
+        k = chain_stiffness(sec, rod.points)
+        i, j = np.nonzero(k)
+        rows.append(i + o)
+        cols.append(j + o)
+        vals.append(k[i, j])
+    stiff = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    # the column vertex of a crossing takes the row vertex's translation (and rotation: rigid)
+    target = np.arange(n)
+    start = {rod.name: int(o) for rod, o in zip(rods, offset, strict=False)}
+    tied = 3 if node_joint == "pin" else 6
+    node_row: dict[int, int] = {}
+    for k_node, row_b, col_b in nodes_on_rods(sample, rods):
+        rn, rj = row_b.rsplit("_", 1)
+        row0 = start[rn] + 6 * int(rj)
+        node_row[k_node] = row0
+        if col_b is not None:
+            cn, cj = col_b.rsplit("_", 1)
+            col0 = start[cn] + 6 * int(cj)
+            target[col0:col0 + tied] = np.arange(row0, row0 + tied)
+    fixed = np.zeros(n, dtype=bool)
+    for rod, o in zip(rods, offset, strict=False):
+        m = len(rod.points)
+        if rod.pinned_start:
+            fixed[o:o + 6] = True
+        if rod.pinned_end:
+            fixed[o + 6 * (m - 1):o + 6 * m] = True
+    free = np.unique(target[~fixed[target]])
+    column = -np.ones(n, dtype=np.int64)
+    column[free] = np.arange(len(free))
+    keep = column[target] >= 0
+    t = sp.csr_matrix((np.ones(int(keep.sum())), (np.flatnonzero(keep), column[target[keep]])),
+                      shape=(n, len(free)))
+    force = np.zeros(n)
+    cur = np.asarray(beam_current_ma, dtype=float)
+    lam = line_mass_mg_per_mm(sample)
+    for rod, o in zip(rods, offset, strict=False):
+        pts = rod.points
+        edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
+        f = vertex_forces_mn(edge_forces_mn(pts, cur[edge_beam], field_at(field_spec, 0.5 * (pts[1:] + pts[:-1]))))
+        if gravity:
+            seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+            f[:-1, 2] -= 0.5 * lam * seg * GRAVITY_MM_MS2
+            f[1:, 2] -= 0.5 * lam * seg * GRAVITY_MM_MS2
+        idx = o + 6 * np.arange(len(pts))
+        for a in range(3):
+            force[idx + a] += f[:, a]
+    u = t @ spla.spsolve((t.T @ stiff @ t).tocsc(), t.T @ force)
+    return np.array([u[node_row[k] + 2] for k in range(len(sample.node_names))])
