@@ -187,6 +187,10 @@ PATH_TOL_MM = 1e-4
 MIN_STEP = 1.0 / 128
 #: Newton iterations one snap-through may take
 JUMP_ITER = 300
+#: descent iterations after which a snap-through hands over to the corrector again, even where
+#: its updates have not shrunk: the exact tangent's steps crawl in curved valleys (each turn of a
+#: stiff piece stretches it to second order) where the mixed tangent converges in a few
+RETRY_EVERY = 8
 
 
 def _stress(data: dict[str, NDArray[np.float64]], qe: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -397,23 +401,23 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
     along ``dq``) keeps the stiff ribbon pieces from stretching as the step turns them, or along
     the straight step where that does better. Where it settles on a saddle it moves downhill along
     a direction of negative curvature (``_unstable_direction``) and goes on. It hands over to the
-    mixed-tangent corrector once the update is below 10 um and shrinking, and takes its answer
-    when it is stable."""
+    mixed-tangent corrector once the update is below 10 um and shrinking (and again every
+    RETRY_EVERY iterations while it stays below 10 um), and takes its answer when it is stable."""
     q = np.array(q, dtype=float)
     step, tried = np.inf, np.inf
     steps: list[float] = []
 
     energy = _homotopy_energy(asm, r0, lam)
-    used = 0
+    used, since = 0, 0
     while used < max_iter:
-        if step < 1e-2 and step < 0.25 * tried:
-            tried = step
+        if step < 1e-2 and (step < 0.25 * tried or since >= RETRY_EVERY):
+            tried, since = step, 0
             start = _Point(q, _stress(asm.data, asm.gather(q)), None, None, 0, np.inf, np.inf)
             new, n = _corrector(asm, r0, lam, start, nodes, tol_mm)
             used += n
             if new is not None and new.hmat is not None and _escape(asm, r0, lam, new.q, new.hmat, new.lu) is None:
                 return new, used
-        used += 1
+        used, since = used + 1, since + 1
         e0, grad, hmat = asm.terms(q)
         e0 -= (1.0 - lam) * float(r0 @ q)
         grad = grad - (1.0 - lam) * r0
