@@ -139,23 +139,6 @@ def _factor(hmat: sp.csc_matrix) -> spla.SuperLU | None:
         return None
 
 
-def _shifted_direction(hmat: sp.csc_matrix, grad: NDArray[np.float64], cache: TangentCache | None) -> NDArray[
-        np.float64]:
-    scale = float(np.abs(hmat.diagonal()).max())
-    eye = sp.identity(hmat.shape[0], format="csc")
-    for k in range(-8, 3):
-        try:
-            lu = spla.splu((hmat + eye * (scale * 10.0**k)).tocsc())
-        except RuntimeError:
-            continue
-        dq = np.asarray(lu.solve(-grad), dtype=np.float64)
-        if np.all(np.isfinite(dq)) and float(grad @ dq) < 0:
-            if cache is not None:
-                cache.lu = lu
-            return dq
-    raise DeviceError("static solve: no descent direction (Hessian singular at every shift)")
-
-
 #: a Newton update (mm) below which a solve that stops shrinking its updates counts as settled:
 #: 0.1 um, a tenth of the stereo measurement's resolution (the energy's round-off floor, or a
 #: nearly singular Hessian next to a neighbouring equilibrium, can stall Newton just above tol_mm)
@@ -185,12 +168,13 @@ BLOW = 10.0
 PATH_TOL_MM = 1e-4
 #: the shortest load-path step before the path counts as stalled (a limit point: snap-through)
 MIN_STEP = 1.0 / 128
-#: Newton iterations one snap-through may take
-JUMP_ITER = 300
-#: descent iterations after which a snap-through hands over to the corrector again, even where
-#: its updates have not shrunk: the exact tangent's steps crawl in curved valleys (each turn of a
-#: stiff piece stretches it to second order) where the mixed tangent converges in a few
-RETRY_EVERY = 8
+#: Newton iterations one snap-through may take (on the 4x4 a long snap-through through a flat,
+#: curved valley has taken 313)
+JUMP_ITER = 600
+#: the snap-through descent's first shift of the mixed tangent (mN mm per mm^2 or rad^2) and its
+#: floor; the smallest pivots of a settled 4x4 tangent are ~2e-3
+LM_MU0 = 1e-2
+LM_MU_MIN = 1e-9
 
 
 def _stress(data: dict[str, NDArray[np.float64]], qe: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -394,58 +378,57 @@ def _homotopy_energy(asm: Assembler, r0: NDArray[np.float64], lam: float) -> Any
 def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], nodes: NDArray[np.int64],
           tol_mm: float, max_iter: int) -> tuple[_Point, int]:
     """A stable equilibrium of ``g(q) - (1 - lam) r0 = 0`` near ``q`` (a snap-through's end, or
-    the way off an unstable branch): a descent on its energy ``E(q) - (1 - lam) r0 . q``, Newton
-    steps (shifted where not a descent direction) with an Armijo search
-    along the curve ``q + a dq + a^2/2 acc``, whose second-order term ``acc`` (the
-    geodesic acceleration: the Newton correction of the gradient's second directional derivative
-    along ``dq``) keeps the stiff ribbon pieces from stretching as the step turns them, or along
-    the straight step where that does better. Where it settles on a saddle it moves downhill along
-    a direction of negative curvature (``_unstable_direction``) and goes on. It hands over to the
-    mixed-tangent corrector once the update is below 10 um and shrinking (and again every
-    RETRY_EVERY iterations while it stays below 10 um), and takes its answer when it is stable."""
-    q = np.array(q, dtype=float)
-    step, tried = np.inf, np.inf
-    steps: list[float] = []
+    the way off an unstable branch): a descent on its energy ``E(q) - (1 - lam) r0 . q`` by
+    Levenberg-Marquardt steps on the mixed tangent, ``dq = -(H_mix + mu I)^-1 g``.
 
+    The mixed tangent (piece stresses extrapolated linearly from the last step, as in the
+    corrector) keeps the stiff ribbon pieces that a step turns from passing for stretched, which
+    made a descent on the exact tangent crawl for hundreds of iterations in curved valleys; the
+    shift ``mu`` makes every step a descent: it grows (x4) until ``H_mix + mu I`` is positive
+    definite (the inertia of its LDL') and the step passes an Armijo test on the true energy, and
+    shrinks (/3) after every accepted step, so that the steps become the corrector's Newton steps
+    near a minimum. Settled as the corrector (``_converged`` on every dof); a state whose unshifted
+    tangent is not positive definite is left downhill (``_escape``) and the descent goes on."""
+    q = np.array(q, dtype=float)
+    sig = _stress(asm.data, asm.gather(q))
+    k = asm.data["k"]
     energy = _homotopy_energy(asm, r0, lam)
-    used, since = 0, 0
+    e = energy(q)
+    eye = sp.identity(len(q), format="csc")
+    mu, step, used = LM_MU0, np.inf, 0
+    steps: list[float] = []
     while used < max_iter:
-        if step < 1e-2 and (step < 0.25 * tried or since >= RETRY_EVERY):
-            tried, since = step, 0
-            start = _Point(q, _stress(asm.data, asm.gather(q)), None, None, 0, np.inf, np.inf)
-            new, n = _corrector(asm, r0, lam, start, nodes, tol_mm)
-            used += n
-            if new is not None and new.hmat is not None and _escape(asm, r0, lam, new.q, new.hmat, new.lu) is None:
-                return new, used
-        used, since = used + 1, since + 1
-        e0, grad, hmat = asm.terms(q)
-        e0 -= (1.0 - lam) * float(r0 @ q)
+        grad, hmat, d, jac = asm.mixed(q, sig)
         grad = grad - (1.0 - lam) * r0
-        lu = _factor(hmat)
-        dq = np.full(len(q), np.nan) if lu is None else np.asarray(lu.solve(-grad), dtype=np.float64)
-        if not (np.all(np.isfinite(dq)) and float(grad @ dq) < 0):
-            dq = _shifted_direction(hmat, grad, cache := TangentCache())
-            lu = cache.lu
-        assert lu is not None
-        acc = _geodesic_acceleration(asm, q, dq, lu, 1e-2)
-        slope = float(grad @ dq)
-        step = float(np.abs(dq).max())  # every dof (mm or rad): a damped descent can leave the nodes settled first
-        alpha, trial = 1.0, q
-        for _ in range(40):  # the curve, or the straight step where it does better (far from the answer)
-            curve, line = q + alpha * dq + 0.5 * alpha**2 * acc, q + alpha * dq
-            e_curve, e_line = energy(curve), energy(line)
-            trial = curve if e_curve <= e_line else line
-            if min(e_curve, e_line) <= e0 + 1e-4 * alpha * slope + 1e-15 * abs(e0):
-                break
-            alpha *= 0.5
-        q = trial
+        used += 1
+        for _ in range(60):
+            lu = _factor((hmat + mu * eye).tocsc())
+            if lu is not None and np.array_equal(lu.perm_r, lu.perm_c) and bool(np.all(lu.U.diagonal() > 0)):
+                dq = np.asarray(lu.solve(-grad), dtype=np.float64)
+                slope = float(grad @ dq)
+                if np.all(np.isfinite(dq)):
+                    trial = q + dq
+                    e_trial = energy(trial)
+                    # (a step whose predicted gain is below the energy's round-off passes as it is)
+                    if e_trial <= e + 1e-4 * slope or -slope <= 1e-13 * max(abs(e), 1.0):
+                        break
+            mu *= 4.0
+        else:
+            raise DeviceError(f"static solve: no descent step at load path {lam:.4f} (shift {mu:.3g})")
+        sig = np.einsum("hij,hj->hi", k, d + np.einsum("hij,hj->hi", jac, asm.gather(dq)))
+        q, e = trial, e_trial
+        step = float(np.abs(dq).max())  # every dof (mm or rad): a descent can leave the nodes settled first
         steps.append(step)
-        if _converged(steps, tol_mm):  # settled by the minimiser itself (the corrector could not)
-            off = _escape(asm, r0, lam, q, hmat, lu)  # the tangent before the step
+        mu = max(mu / 3.0, LM_MU_MIN)
+        if _converged(steps, tol_mm):
+            grad, hmat, _, jac = asm.mixed(q, sig)
+            used += 1
+            off = _escape(asm, r0, lam, q, hmat, None)
             if off is None:
-                return _Point(q, _stress(asm.data, asm.gather(q)), None, None, used, step,
-                              float(np.abs(grad).max())), used
-            q, steps, step, tried = off, [], np.inf, np.inf  # a saddle: off it, and on
+                return _Point(q, sig, None, None, used, step,
+                              float(np.abs(grad - (1.0 - lam) * r0).max())), used
+            q, steps, mu = off, [], LM_MU0  # a saddle: off it, and on
+            sig, e = _stress(asm.data, asm.gather(q)), energy(q)
     raise DeviceError(f"static solve: no stable state found in {max_iter} Newton iterations of the energy "
                       f"search at load path {lam:.4f} (last step {step:.3g} mm)")
 
