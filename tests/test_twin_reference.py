@@ -7,8 +7,9 @@ slow tests re-run parts of that script and check the data and the reference's ow
 
 What holds, and what does not (README, "Where they disagree"): in the small-signal range the fast
 model matches the finest reference within a few %; at large deflection (≥ 5 mA on one beam) it is
-much too stiff. The 5% criterion of the twin issue is kept below as a strict xfail, so that the day
-the fast model meets it the suite says so.
+much too stiff, while the corotational model follows the fine beam and comes within 5.0-6.2% of
+the fine 2x2 mesh. The 5% criteria of the twin issue that do not hold are kept as strict xfails,
+so that the day a model meets them the suite says so.
 """
 
 import itertools
@@ -39,7 +40,7 @@ def test_mesh_reference_is_converged_and_its_gravity_sag_matches_the_fast_model(
     s = get_sample(data["sample"])
     red = build_reduced(s, FieldSpec())
     sag = solve_static(red, np.zeros(len(s.beams))).q[red.node_dof[:, 2]]
-    assert sag == pytest.approx(np.array(data["base_z_mm"]), rel=0.1)  # -0.269 vs -0.285 mm
+    assert sag == pytest.approx(np.array(data["base_z_mm"]), rel=0.03)  # -0.269 vs -0.266 mm
 
 
 def test_reference_data_is_converged_and_refines_monotonically():
@@ -109,15 +110,27 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_one_beam_f
     assert flat[27.5] > 4 * fast_beam([27.5])[27.5]  # the superelements' 0.81 mm: 5x too stiff
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 moves 40-60% less than the fine 2x2 (README)")
-def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
+def _corot_mesh_errors() -> list[float]:
+    """Largest node difference of the corotational 2x2 from the fine one, per case, over the
+    fine case's largest displacement."""
     from twin.statics.corot_solver import PIECE_MM
 
     data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     fast = fast_mesh(data["sample"], [c["volts"] for c in data["cases"]], piece_mm=PIECE_MM)
-    for case, f in zip(data["cases"], fast, strict=True):
-        fine = np.array(case["node_dz_mm"])
-        assert np.abs(f - fine).max() <= 0.05 * np.abs(fine).max(), case["volts"]
+    return [float(np.abs(f - np.array(c["node_dz_mm"])).max() / np.abs(c["node_dz_mm"]).max())
+            for c, f in zip(data["cases"], fast, strict=True)]
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 is 5.0-6.2% from the fine 2x2 at ds 0.1 mm, "
+                                       "which is itself stiff by up to 12% on one beam (README)")
+def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
+    assert max(_corot_mesh_errors()) <= 0.05
+
+
+def test_corotational_model_follows_the_fine_2x2_mesh():
+    """What holds today (README: 5.0%, 5.0%, 6.2% of the largest displacement), kept from
+    regressing; the superelements are 20-45% off on the same cases (the xfail above them)."""
+    assert max(_corot_mesh_errors()) <= 0.07
 
 
 @pytest.mark.slow
