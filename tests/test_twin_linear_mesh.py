@@ -23,11 +23,12 @@ from twin.statics.solver import build_reduced, solve_static
 DRIVES_2X2 = ((1.0, 0, 0, 0, 1.0, 0, 0, 0), (1.0, 0, 0, 1.0, 0, 0, 0, 0))  # W0 = S0, W0 = E1 (shape)
 
 
-@pytest.mark.parametrize("name", ["2x2-nonlinear", "4x4"])
-def test_every_rod_of_the_mujoco_device_lies_flat(name):
-    """The ribbon's width lies in the plane for rows and columns alike: every edge's first
-    material director (MuJoCo's plastic state: t, u per edge) has no z component."""
-    xml, rods = device_xml(get_sample(name), ds_mm=0.2, gravity=False)
+@pytest.mark.parametrize(("name", "cut"), [("2x2-nonlinear", ()), ("4x4", ()), ("4x4", ("col1.2", "row2.1"))])
+def test_every_rod_of_the_mujoco_device_lies_flat(name, cut):
+    """The ribbon's width lies in the plane for rows and columns alike, and for the halves of a
+    cut rod (which start inside a serpentine): every edge's first material director (MuJoCo's
+    plastic state: t, u per edge) has no z component."""
+    xml, rods = device_xml(get_sample(name), ds_mm=0.2, cut=cut, gravity=False)
     m = mujoco.MjModel.from_xml_string(xml)
     d = mujoco.MjData(m)
     mujoco.mj_step(m, d)
