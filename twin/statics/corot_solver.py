@@ -421,7 +421,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
         steps.append(step)
         mu = max(mu / 3.0, LM_MU_MIN)
         if _converged(steps, tol_mm):
-            grad, hmat, _, jac = asm.mixed(q, sig)
+            grad, hmat, _, _ = asm.mixed(q, sig)
             used += 1
             off = _escape(asm, r0, lam, q, hmat, None)
             if off is None:
