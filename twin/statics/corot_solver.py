@@ -171,10 +171,12 @@ MIN_STEP = 1.0 / 128
 #: Newton iterations one snap-through may take (on the 4x4 a long snap-through through a flat,
 #: curved valley has taken 313)
 JUMP_ITER = 600
-#: the snap-through descent's first shift of the mixed tangent (mN mm per mm^2 or rad^2) and its
-#: floor; the smallest pivots of a settled 4x4 tangent are ~2e-3
+#: the snap-through descent's first shift of the mixed tangent (mN mm per mm^2 or rad^2), its
+#: floor, and its shrink factor after an accepted step; the smallest pivots of a settled 4x4
+#: tangent are ~2e-3 (1e-4 and 10 gave the same bench medians within 5%)
 LM_MU0 = 1e-2
 LM_MU_MIN = 1e-9
+LM_SHRINK = 3.0
 
 
 def _stress(data: dict[str, NDArray[np.float64]], qe: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -419,7 +421,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
         q, e = trial, e_trial
         step = float(np.abs(dq).max())  # every dof (mm or rad): a descent can leave the nodes settled first
         steps.append(step)
-        mu = max(mu / 3.0, LM_MU_MIN)
+        mu = max(mu / LM_SHRINK, LM_MU_MIN)
         if _converged(steps, tol_mm):
             grad, hmat, _, _ = asm.mixed(q, sig)
             used += 1
