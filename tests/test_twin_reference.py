@@ -12,6 +12,7 @@ the fine 2x2 mesh. The 5% criteria of the twin issue that do not hold are kept a
 so that the day a model meets them the suite says so.
 """
 
+import functools
 import itertools
 import json
 from pathlib import Path
@@ -110,15 +111,16 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_one_beam_f
     assert flat[27.5] > 4 * fast_beam([27.5])[27.5]  # the superelements' 0.81 mm: 5x too stiff
 
 
-def _corot_mesh_errors() -> list[float]:
+@functools.cache
+def _corot_mesh_errors() -> tuple[float, ...]:
     """Largest node difference of the corotational 2x2 from the fine one, per case, over the
     fine case's largest displacement."""
     from twin.statics.corot_solver import PIECE_MM
 
     data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     fast = fast_mesh(data["sample"], [c["volts"] for c in data["cases"]], piece_mm=PIECE_MM)
-    return [float(np.abs(f - np.array(c["node_dz_mm"])).max() / np.abs(c["node_dz_mm"]).max())
-            for c, f in zip(data["cases"], fast, strict=True)]
+    return tuple(float(np.abs(f - np.array(c["node_dz_mm"])).max() / np.abs(c["node_dz_mm"]).max())
+                 for c, f in zip(data["cases"], fast, strict=True))
 
 
 @pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 is 5.0-6.2% from the fine 2x2 at ds 0.1 mm, "
