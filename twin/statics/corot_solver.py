@@ -129,14 +129,23 @@ class Assembler(SuperelementAssembler):
         return grad, sp.csc_matrix((hess_e[self._okm], self._rc), shape=(n, n)), d, jac
 
 
-def _factor(hmat: sp.csc_matrix) -> spla.SuperLU | None:
+def _factor(hmat: sp.csc_matrix, pivot_thresh: float = 0.01) -> spla.SuperLU | None:
     """LU of a symmetric tangent: symmetric ordering, diagonal pivots preferred (2-3x faster than
-    the default column ordering here, with a third of its fill); None when singular."""
+    the default column ordering here, with a third of its fill; ``pivot_thresh`` 0: diagonal
+    pivots only, an LDL'); None when singular."""
     try:
-        return spla.splu(hmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.01,
+        return spla.splu(hmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=pivot_thresh,
                          options={"SymmetricMode": True})
     except RuntimeError:
         return None
+
+
+def _linear_stress(k: NDArray[np.float64], d: NDArray[np.float64], jac: NDArray[np.float64],
+                   dqe: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The pieces' stresses (H, 12) extrapolated linearly over a step: ``K (d + J dqe)`` for their
+    deformations ``d``, its Jacobians ``J`` and the step of their end dofs ``dqe`` (H, 12) (the
+    mixed-integration-point update)."""
+    return np.einsum("hij,hj->hi", k, d + np.einsum("hij,hj->hi", jac, dqe))
 
 
 #: a Newton update (mm) below which a solve that stops shrinking its updates counts as settled:
@@ -173,7 +182,7 @@ MIN_STEP = 1.0 / 128
 JUMP_ITER = 600
 #: the snap-through descent's first shift of the mixed tangent (mN mm per mm^2 or rad^2), its
 #: floor, and its shrink factor after an accepted step; the smallest pivots of a settled 4x4
-#: tangent are ~2e-3 (1e-4 and 10 gave the same bench medians within 5%)
+#: tangent are ~2e-3
 LM_MU0 = 1e-2
 LM_MU_MIN = 1e-9
 LM_SHRINK = 3.0
@@ -228,7 +237,7 @@ def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Poin
         if not np.isfinite(step) or (steps and step > BLOW * max(steps[0], 1e-2)):
             return None, it
         # the stresses follow the linearised deformation, not the deformation of the new state
-        sig = np.einsum("hij,hj->hi", k, d + np.einsum("hij,hj->hi", jac, asm.gather(dq)))
+        sig = _linear_stress(k, d, jac, asm.gather(dq))
         q = q + dq
         steps.append(step)
         if _converged(steps, tol_mm) or (tol_mm < PATH_TOL_MM and _quadratic_done(steps, tol_mm)):
@@ -301,11 +310,8 @@ def _unstable_direction(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> 
     Lanczos started from x = L'^-1 e_j for the most negative pivot d_j, x' H x = d_j), or x itself
     where that fails."""
     if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):  # pivoted off the diagonal: LDL' anew
-        try:
-            lu = spla.splu(hmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        except RuntimeError:
-            return None
-        if not np.array_equal(lu.perm_r, lu.perm_c):
+        lu = _factor(hmat, pivot_thresh=0.0)
+        if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):
             return None
     u = lu.U.tocsr()
     d = u.diagonal()
@@ -417,7 +423,7 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
             mu *= 4.0
         else:
             raise DeviceError(f"static solve: no descent step at load path {lam:.4f} (shift {mu:.3g})")
-        sig = np.einsum("hij,hj->hi", k, d + np.einsum("hij,hj->hi", jac, asm.gather(dq)))
+        sig = _linear_stress(k, d, jac, asm.gather(dq))
         q, e = trial, e_trial
         step = float(np.abs(dq).max())  # every dof (mm or rad): a descent can leave the nodes settled first
         steps.append(step)
