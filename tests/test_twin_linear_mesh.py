@@ -70,7 +70,7 @@ def test_the_linear_mesh_obeys_superposition_and_flips_with_the_current():
 @pytest.mark.slow
 def test_the_mujoco_mesh_approaches_the_linear_mesh_at_a_small_drive():
     """The fine MuJoCo 2x2 (ds 0.1 mm, no gravity) at 1 mV, W0 = S0, against the linear mesh: the
-    pattern and size agree (within 10% of the largest height; measured 2.0%, 6.7 min). With the
+    pattern and size agree (within 10% of the largest height; 6.7 min). With the
     columns on edge, at 10 mV, it answered n0_0 = -0.022 mm where the linear mesh has 0.0001 mm
     (-0.29 of the linear mesh's largest height)."""
     s = get_sample("2x2-nonlinear")
