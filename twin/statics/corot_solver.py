@@ -289,7 +289,7 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
         if (flips < MAX_FLIPS or l1 == 1.0) and new.hmat is not None and (
                 off := _escape(asm, r0, l1, new.q, new.hmat, new.lu)) is not None:
             # the path has gone through a bifurcation onto an unstable branch: leave it downhill
-            new, used = _jump(asm, r0, l1, off, nodes, tol, JUMP_ITER)
+            new, used = _jump(asm, r0, l1, off[0], nodes, tol, JUMP_ITER, _shift_past(off[1]))
             total, flips, dl = total + used, flips + 1, 0.5 * dl
         lam, point = l1, new
         if lam == 1.0:
@@ -302,17 +302,34 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
 MAX_FLIPS = 8
 
 
-def _unstable_direction(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> NDArray[np.float64] | None:
-    """A direction of negative curvature of the tangent ``hmat`` (``lu`` its factorisation, if
-    known), or None when it is positive definite (a stable equilibrium). The LU pivoted on the
-    diagonal, so it is an LDL' factorisation and the negative pivots count the negative eigenvalues (Sylvester's law of
-    inertia); the direction is the eigenvector of the most negative eigenvalue (shift-invert
-    Lanczos started from x = L'^-1 e_j for the most negative pivot d_j, x' H x = d_j), or x itself
-    where that fails."""
-    if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):  # pivoted off the diagonal: LDL' anew
+def _ldl(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> spla.SuperLU | None:
+    """``lu`` if it pivoted on the diagonal (an LDL' factorisation: U = D L'), else an LDL' of
+    ``hmat`` anew; None when that fails too (singular, or off-diagonal pivots needed)."""
+    if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):
         lu = _factor(hmat, pivot_thresh=0.0)
         if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):
             return None
+    return lu
+
+
+def _positive_definite(lu: spla.SuperLU) -> bool:
+    """Whether an LDL' factorisation (``_ldl``) has only positive pivots (Sylvester's law of inertia)."""
+    return bool(np.all(lu.U.diagonal() > 0))
+
+
+def _unstable_direction(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> tuple[
+        NDArray[np.float64], float] | None:
+    """A direction of negative curvature of the tangent ``hmat`` and its curvature ``v'Hv / v'v``
+    (``lu`` the tangent's factorisation, if known), or None when it is positive definite (a stable
+    equilibrium). From an LDL' factorisation (``_ldl``: the negative pivots count the negative
+    eigenvalues, Sylvester's law of inertia) the direction is x = L'^-1 e_j for the most negative
+    pivot d_j (x' H x = d_j), sharpened to an eigenvector of a negative eigenvalue by shift-invert
+    Lanczos started from x, shifted to twice x's curvature (the most negative eigenvalue lies
+    below x's curvature; a shift far below it, as the pivot d_j often is, made Lanczos take
+    hundreds of solves), or x itself where that fails."""
+    lu = _ldl(hmat, lu)
+    if lu is None:
+        return None
     u = lu.U.tocsr()
     d = u.diagonal()
     j = int(np.argmin(d))
@@ -321,17 +338,19 @@ def _unstable_direction(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> 
     e = np.zeros(len(d))  # a direction from the factorisation: U = D L', L' x = e_j
     e[j] = d[j]
     v = np.asarray(spla.spsolve_triangular(u, e, lower=False), dtype=np.float64)[lu.perm_c]
-    if not (np.all(np.isfinite(v)) and float(v @ (hmat @ v)) < 0):
+    if not np.all(np.isfinite(v)):
         return None
-    try:  # sharpened to the eigenvector of the most negative eigenvalue: shift-invert Lanczos below
-        # it, started from that direction (ARPACK's default start is random: answers must repeat)
-        w, vec = spla.eigsh(hmat, k=1, sigma=min(-1e-2, 2 * float(d[j])), which="LM", tol=1e-6, maxiter=3000,
-                            v0=v / np.linalg.norm(v))
+    v = v / np.linalg.norm(v)
+    curv = float(v @ (hmat @ v))
+    if curv >= 0:
+        return None
+    try:  # ARPACK's default start is random: answers must repeat
+        w, vec = spla.eigsh(hmat, k=1, sigma=2.0 * curv, which="LM", tol=1e-6, maxiter=300, v0=v)
         if w[0] < 0:
-            return np.asarray(vec[:, 0], dtype=np.float64)
+            return np.asarray(vec[:, 0], dtype=np.float64), float(w[0])
     except (spla.ArpackError, RuntimeError):
         pass
-    return v
+    return v, curv
 
 
 #: an unstable state from which the way downhill gains less than this (mN mm = 1e-15 J) counts as
@@ -340,51 +359,79 @@ def _unstable_direction(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> 
 NEUTRAL_MN_MM = 1e-9
 
 
+#: the escape from a saddle moves its largest dof by 1e-5 (mm or rad), doubling this many times at
+#: most (to ~1e-2, where the mixed energy along a straight line still follows its quadratic model)
+ESCAPE_DOUBLINGS = 10
+
+
 def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], hmat: sp.csc_matrix,
-            lu: spla.SuperLU | None) -> NDArray[np.float64] | None:
+            lu: spla.SuperLU | None) -> tuple[NDArray[np.float64], float] | None:
     """The state downhill of an unstable equilibrium ``q`` of the homotopy at ``lam`` (``hmat``
-    its tangent, ``lu`` the tangent's LU if known), or None when it is stable or neutral.
-    Downhill is along the curve ``q + a v + a^2/2 acc`` from the
-    negative-curvature direction ``v`` (``_unstable_direction``), ``acc`` its geodesic
-    acceleration (so the stiff pieces that ``v`` turns do not stretch); the largest dof moves
-    from 1e-5 (mm or rad) and doubles while the energy falls."""
-    down = _unstable_direction(hmat, lu)
-    if down is None:
+    its tangent, ``lu`` the tangent's LU if known) and the negative curvature it left along, or
+    None when it is stable or neutral.
+
+    Downhill is along the straight line ``q + a v`` from the negative-curvature direction ``v``
+    (``_unstable_direction``), judged by the mixed energy (``_mixed_energy``: a straight move turns
+    stiff ribbon pieces and stretches them to second order, which the true energy charges at the
+    same order as the gain along ``v``, and which the descent that follows takes out again); the
+    largest dof moves from 1e-5 (mm or rad) and doubles while the mixed energy falls, at most
+    ESCAPE_DOUBLINGS times. A gain below NEUTRAL_MN_MM counts as neutral."""
+    found = _unstable_direction(hmat, lu)
+    if found is None:
         return None
+    down, curv = found
     energy = _homotopy_energy(asm, r0, lam)
+    chord, k = asm.data["chord"], asm.data["k"]
+
+    def deformation(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        return corot.frames(asm.gather(x), chord)[1]
+
     v = down / max(float(np.abs(down).max()), 1e-300)  # often a local mode of one leg: no node moves
-    lu = lu if lu is not None else _factor(hmat)
-    acc = np.zeros_like(v) if lu is None else _geodesic_acceleration(asm, q, v, lu, 1e-3)
+    d0, h = deformation(q), 1e-6
+    jv = (deformation(q + h * v) - deformation(q - h * v)) / (2.0 * h)  # the deformations' rate along v
     e0 = energy(q)
-    best, e_best = q, e0
+    best, m_best = q, e0
     for sign in (1.0, -1.0):
-        for a in 1e-5 * 2.0 ** np.arange(20):
-            trial = q + sign * a * v + 0.5 * a * a * acc
-            e = energy(trial)
-            if e >= e_best:
+        for a in 1e-5 * 2.0 ** np.arange(ESCAPE_DOUBLINGS + 1):
+            trial = q + sign * a * v
+            miss = deformation(trial) - d0 - sign * a * jv
+            m = energy(trial) - 0.5 * float(np.einsum("hi,hij,hj->", miss, k, miss))
+            if m >= m_best:
                 break
-            best, e_best = trial, e
-    return best if e_best < e0 - NEUTRAL_MN_MM else None
-
-
-def _geodesic_acceleration(asm: Assembler, q: NDArray[np.float64], v: NDArray[np.float64], lu: spla.SuperLU,
-                           max_move: float) -> NDArray[np.float64]:
-    """The second-order term of the curve ``q + a v + a^2/2 acc`` along which the gradient stays
-    linear to second order: ``acc = -H^-1 (d^2 g / da^2)``, central differences over a step that
-    moves no dof by more than ``max_move`` (mm or rad) (zero where the solve fails). It keeps the stiff pieces that a
-    straight move along ``v`` would turn from stretching."""
-    h = min(1.0, max_move / max(float(np.abs(v).max()), 1e-300))
-    g2 = (asm.gradient(q + h * v) + asm.gradient(q - h * v) - 2.0 * asm.gradient(q)) / h**2
-    acc = np.asarray(lu.solve(-g2), dtype=np.float64)
-    return acc if np.all(np.isfinite(acc)) else np.zeros_like(q)
+            best, m_best = trial, m
+    return (best, curv) if m_best < e0 - NEUTRAL_MN_MM else None
 
 
 def _homotopy_energy(asm: Assembler, r0: NDArray[np.float64], lam: float) -> Any:
     return lambda x: asm.energy(x) - (1.0 - lam) * float(r0 @ x)
 
 
+def _mixed_energy(asm: Assembler, e_trial: float, trial: NDArray[np.float64], d: NDArray[np.float64],
+                  jac: NDArray[np.float64], dq: NDArray[np.float64]) -> float:
+    """The Hellinger-Reissner (mixed) energy (mN mm) of the state ``trial`` reached by the step
+    ``dq`` with the pieces' stresses extrapolated linearly over it, ``sig = K (d + J dq)``:
+    ``sum sig . d_trial - 1/2 sig K^-1 sig + loads = E(trial) - 1/2 sum a' K a`` with ``a`` the
+    part of the pieces' new deformation that the linearisation missed (``e_trial`` = ``E(trial)``).
+    A straight step that turns a stiff ribbon piece stretches it to second order; in ``E`` that
+    stretch costs ``1/2 a' K a``, and an energy test on ``E`` limited a descent along a soft,
+    curved valley to steps of a few mrad (hundreds of iterations on the 4x4); the mixed energy,
+    the descent's counterpart of the mixed tangent, does not charge it, and the next step takes
+    the stretch out again."""
+    _, d_new = corot.frames(asm.gather(trial), asm.data["chord"])
+    miss = d_new - d - np.einsum("hij,hj->hi", jac, asm.gather(dq))
+    return e_trial - 0.5 * float(np.einsum("hi,hij,hj->", miss, asm.data["k"], miss))
+
+
+def _shift_past(curvature: float) -> float:
+    """The first Levenberg-Marquardt shift after leaving a saddle of negative ``curvature``: just
+    past it, so that the first steps follow the unstable mode at its own scale (a large shift
+    damps a soft mode's steps below the tolerance, and the descent would stop next to the saddle
+    and leave it again, a micrometre at a time)."""
+    return max(2.0 * abs(curvature), LM_MU_MIN)
+
+
 def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], nodes: NDArray[np.int64],
-          tol_mm: float, max_iter: int) -> tuple[_Point, int]:
+          tol_mm: float, max_iter: int, mu0: float = LM_MU0) -> tuple[_Point, int]:
     """A stable equilibrium of ``g(q) - (1 - lam) r0 = 0`` near ``q`` (a snap-through's end, or
     the way off an unstable branch): a descent on its energy ``E(q) - (1 - lam) r0 . q`` by
     Levenberg-Marquardt steps on the mixed tangent, ``dq = -(H_mix + mu I)^-1 g``.
@@ -392,33 +439,53 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
     The mixed tangent (piece stresses extrapolated linearly from the last step, as in the
     corrector) keeps the stiff ribbon pieces that a step turns from passing for stretched, which
     made a descent on the exact tangent crawl for hundreds of iterations in curved valleys; the
-    shift ``mu`` makes every step a descent: it grows (x4) until ``H_mix + mu I`` is positive
-    definite (the inertia of its LDL') and the step passes an Armijo test on the true energy, and
-    shrinks (/3) after every accepted step, so that the steps become the corrector's Newton steps
-    near a minimum. Settled as the corrector (``_converged`` on every dof); a state whose unshifted
-    tangent is not positive definite is left downhill (``_escape``) and the descent goes on."""
+    shift ``mu`` (first ``mu0``) makes every step a descent: it grows (x4) until ``H_mix + mu I``
+    is positive definite (the inertia of its LDL') and the step passes an Armijo test on the true
+    energy, and shrinks (/3) after every accepted step, so that the steps become the corrector's
+    Newton steps near a minimum. Where the steps have settled (``_converged`` on every dof), the
+    unshifted tangent decides: positive definite, the state is a minimum when its Newton step is
+    settled too, or gains less than NEUTRAL_MN_MM (a flat valley), else the shift hid a soft
+    mode and the descent goes on with the smallest shift; indefinite, the state is a saddle, left
+    downhill (``_escape``), and the descent goes on from just past its curvature
+    (``_shift_past``). The end point keeps its tangent's LDL' (a chord predictor for what follows)."""
     q = np.array(q, dtype=float)
     sig = _stress(asm.data, asm.gather(q))
     k = asm.data["k"]
     energy = _homotopy_energy(asm, r0, lam)
     e = energy(q)
     eye = sp.identity(len(q), format="csc")
-    mu, step, used = LM_MU0, np.inf, 0
+    mu, step, used = mu0, np.inf, 0
     steps: list[float] = []
     while used < max_iter:
         grad, hmat, d, jac = asm.mixed(q, sig)
         grad = grad - (1.0 - lam) * r0
         used += 1
+        if steps and _converged(steps, tol_mm):
+            lu0 = _ldl(hmat)
+            if lu0 is not None and _positive_definite(lu0):
+                dqn = np.asarray(lu0.solve(-grad), dtype=np.float64)
+                newton = float(np.abs(dqn).max())
+                if newton < max(10.0 * steps[-1], 10.0 * tol_mm, STALL_MM) or -0.5 * float(grad @ dqn) < NEUTRAL_MN_MM:
+                    return _Point(q, sig, lu0, jac, used, step, float(np.abs(grad).max()), hmat), used
+                steps, mu = [], LM_MU_MIN  # the shift damped a soft mode: on, with Newton's steps
+            else:
+                off = _escape(asm, r0, lam, q, hmat, lu0)
+                if off is None:  # neutral
+                    return _Point(q, sig, None, None, used, step, float(np.abs(grad).max())), used
+                q, steps, mu = off[0], [], _shift_past(off[1])  # a saddle: off it, and on
+                sig, e = _stress(asm.data, asm.gather(q)), energy(q)
+                continue
         for _ in range(60):
             lu = _factor((hmat + mu * eye).tocsc())
-            if lu is not None and np.array_equal(lu.perm_r, lu.perm_c) and bool(np.all(lu.U.diagonal() > 0)):
+            if lu is not None and np.array_equal(lu.perm_r, lu.perm_c) and _positive_definite(lu):
                 dq = np.asarray(lu.solve(-grad), dtype=np.float64)
                 slope = float(grad @ dq)
                 if np.all(np.isfinite(dq)):
                     trial = q + dq
                     e_trial = energy(trial)
                     # (a step whose predicted gain is below the energy's round-off passes as it is)
-                    if e_trial <= e + 1e-4 * slope or -slope <= 1e-13 * max(abs(e), 1.0):
+                    if _mixed_energy(asm, e_trial, trial, d, jac, dq) <= e + 1e-4 * slope or (
+                            -slope <= 1e-13 * max(abs(e), 1.0)):
                         break
             mu *= 4.0
         else:
@@ -428,15 +495,6 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
         step = float(np.abs(dq).max())  # every dof (mm or rad): a descent can leave the nodes settled first
         steps.append(step)
         mu = max(mu / LM_SHRINK, LM_MU_MIN)
-        if _converged(steps, tol_mm):
-            grad, hmat, _, _ = asm.mixed(q, sig)
-            used += 1
-            off = _escape(asm, r0, lam, q, hmat, None)
-            if off is None:
-                return _Point(q, sig, None, None, used, step,
-                              float(np.abs(grad - (1.0 - lam) * r0).max())), used
-            q, steps, mu = off, [], LM_MU0  # a saddle: off it, and on
-            sig, e = _stress(asm.data, asm.gather(q)), energy(q)
     raise DeviceError(f"static solve: no stable state found in {max_iter} Newton iterations of the energy "
                       f"search at load path {lam:.4f} (last step {step:.3g} mm)")
 
