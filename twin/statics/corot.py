@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import NDArray
 
+from twin.statics import ckernel
 from twin.statics.pieces import LEVI_CIVITA
 
 jax.config.update("jax_enable_x64", True)
@@ -233,29 +234,123 @@ _grad_all = jax.jit(jax.vmap(jax.grad(piece_energy)))
 _frames_all = jax.jit(local_frames)
 
 
-def energies(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> NDArray[np.float64]:
+# ---------------------------------------------------------------------------------------------
+# the batched functions: compiled C kernels of the per-piece functions above where a C compiler
+# is found (``twin.statics.ckernel``: generated from this JAX code, ~4x faster than XLA here),
+# else JAX itself (``METATWIN_KERNEL=jax`` forces JAX)
+
+F64 = NDArray[np.float64]
+_KEY_TEXT = "".join(open(f).read() for f in (__file__, ckernel.__file__))
+_KERNELS: dict[str, ckernel.Kernel | None] = {}
+_PACKED: list[tuple[dict[str, F64], F64]] = []
+
+
+def _kernel(name: str, fn: Any, example: tuple[Any, ...]) -> ckernel.Kernel | None:
+    if name not in _KERNELS:
+        _KERNELS[name] = ckernel.compile_piecewise(name, fn, example, _KEY_TEXT)
+    return _KERNELS[name]
+
+
+def _one(data: dict[str, F64]) -> dict[str, F64]:
+    return {k: np.asarray(v[0]) for k, v in data.items()}
+
+
+def _packed(data: dict[str, F64]) -> F64:
+    """The per-piece data flattened in ``jax.tree`` order (sorted keys), (H, n); the last few kept."""
+    for d, arr in _PACKED:
+        if d is data:
+            return arr
+    h = len(data["chord"])
+    arr = np.ascontiguousarray(np.concatenate([np.asarray(data[k]).reshape(h, -1) for k in sorted(data)], axis=1))
+    _PACKED.insert(0, (data, arr))
+    del _PACKED[4:]
+    return arr
+
+
+def _split(y: F64, shapes: tuple[tuple[int, ...], ...]) -> tuple[F64, ...]:
+    out, at = [], 0
+    for shape in shapes:
+        n = int(np.prod(shape))
+        out.append(y[:, at:at + n].reshape((len(y), *shape)))
+        at += n
+    return tuple(out)
+
+
+def kernel_kind() -> str:
+    """``c`` where the compiled kernels are in use, ``jax`` where JAX computes the pieces."""
+    return "c" if _kernel("corot_energy", piece_energy, (np.zeros(12), _EXAMPLE)) is not None else "jax"
+
+
+#: per-piece data of the right shapes (the kernels do not depend on the values)
+_EXAMPLE = {"k": np.eye(12), "chord": np.ones(3), "w0": np.zeros((3, 3)), "q2": np.zeros((3, 12, 12)),
+            "h1": np.zeros((3, 3, 12)), "h1p": np.zeros((3, 3, 12)), "f_tot": np.zeros(3), "f_p": np.zeros((3, 3)),
+            "f_t": np.zeros((3, 3, 12)), "b": np.zeros(3)}
+
+
+def _compiled(name: str, fn: Any, example: tuple[Any, ...], data: dict[str, F64]) -> ckernel.Kernel | None:
+    """The kernel where it exists and ``data`` has the shapes it was made for."""
+    if set(data) != set(_EXAMPLE) or any(np.shape(data[k])[1:] != np.shape(v) for k, v in _EXAMPLE.items()):
+        return None
+    return _kernel(name, fn, example)
+
+
+def _mixed_one(qe: Any, sig: Any, p: dict[str, Any]) -> tuple[Any, ...]:
+    return _piece_terms(qe, sig, p)
+
+
+_Z12 = np.zeros(12)
+
+
+def energies(qe: F64, data: dict[str, F64]) -> F64:
     """(H,) piece energies for end dofs ``qe`` (H, 12)."""
-    return np.asarray(_energy_all(qe, data))
+    k = _compiled("corot_energy", piece_energy, (_Z12, _EXAMPLE), data)
+    if k is None:
+        return np.asarray(_energy_all(qe, data))
+    return k(qe, _packed(data))[:, 0]
 
 
-def gradients(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> NDArray[np.float64]:
-    return np.asarray(_grad_all(qe, data))
+def gradients(qe: F64, data: dict[str, F64]) -> F64:
+    """(H, 12) piece energy gradients in their end dofs."""
+    k = _compiled("corot_gradient", jax.grad(piece_energy), (_Z12, _EXAMPLE), data)
+    if k is None:
+        return np.asarray(_grad_all(qe, data))
+    return k(qe, _packed(data))
 
 
-def terms(qe: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> tuple[
-        NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+def terms(qe: F64, data: dict[str, F64]) -> tuple[F64, F64, F64]:
     """Energies (H,), gradients (H, 12) and exact Hessians (H, 12, 12) of all pieces."""
-    e, g, h = _exact_all(qe, data)
-    return np.asarray(e), np.asarray(g), np.asarray(h)
+    k = _compiled("corot_mixed", _mixed_one, (_Z12, _Z12, _EXAMPLE), data)
+    if k is None:
+        e, g, h = _exact_all(qe, data)
+        return np.asarray(e), np.asarray(g), np.asarray(h)
+    sig = np.einsum("hij,hj->hi", data["k"], frames(qe, data["chord"])[1])  # the state's own stresses
+    e, g, h, _, _ = _split(k(qe, sig, _packed(data)), ((), (12,), (12, 12), (12,), (12, 12)))
+    return e, g, h
 
 
-def mixed_terms(qe: NDArray[np.float64], sig: NDArray[np.float64], data: dict[str, NDArray[np.float64]]) -> tuple[
-        NDArray[np.float64], ...]:
+def mixed_terms(qe: F64, sig: F64, data: dict[str, F64]) -> tuple[F64, ...]:
     """Energies (H,), gradients (H, 12), mixed tangents (H, 12, 12) for the piece stresses ``sig``
     (H, 12), local deformations (H, 12) and their Jacobians (H, 12, 12): see ``_piece_terms``."""
-    return tuple(np.asarray(x) for x in _terms_all(qe, sig, data))
+    k = _compiled("corot_mixed", _mixed_one, (_Z12, _Z12, _EXAMPLE), data)
+    if k is None:
+        return tuple(np.asarray(x) for x in _terms_all(qe, sig, data))
+    return _split(k(qe, sig, _packed(data)), ((), (12,), (12, 12), (12,), (12, 12)))
 
 
-def frames(qe: NDArray[np.float64], chord: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    rot, d = _frames_all(qe, chord)
-    return np.asarray(rot), np.asarray(d)
+def frames(qe: F64, chord: F64) -> tuple[F64, F64]:
+    """Corotated frames (H, 3, 3) and local deformations (H, 12) of all pieces."""
+    k = _kernel("corot_frames", _frame, (_Z12, np.ones(3))) if np.shape(chord)[1:] == (3,) else None
+    if k is None:
+        rot, d = _frames_all(qe, chord)
+        return np.asarray(rot), np.asarray(d)
+    rot, d = _split(k(qe, chord), ((3, 3), (12,)))
+    return rot, d
+
+
+def jax_reference() -> dict[str, Any]:
+    """The JAX versions of the batched functions, for checking the compiled kernels."""
+    return {"energies": lambda qe, data: np.asarray(_energy_all(qe, data)),
+            "gradients": lambda qe, data: np.asarray(_grad_all(qe, data)),
+            "terms": lambda qe, data: tuple(np.asarray(x) for x in _exact_all(qe, data)),
+            "mixed_terms": lambda qe, sig, data: tuple(np.asarray(x) for x in _terms_all(qe, sig, data)),
+            "frames": lambda qe, chord: tuple(np.asarray(x) for x in _frames_all(qe, chord))}
