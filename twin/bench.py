@@ -30,8 +30,9 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
 
         red, solve_static = corot_solver.build_corot(sample, FieldSpec()), corot_solver.solve_static
         asm = corot_solver.Assembler(red, corot_solver.element_loads(red, np.zeros(len(sample.beams))))
-        asm.terms(np.zeros(red.n_dof))
+        asm.terms(np.zeros(red.n_dof))  # (builds the compiled kernels on first use: ~20 s)
         asm.energy(np.zeros(red.n_dof))
+        asm.gradient(np.zeros(red.n_dof))
     net = build_network(sample)
     flat, warm = [], []
     iterations: dict[str, list[int]] = {"flat": [], "warm": []}
@@ -56,7 +57,7 @@ def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
     rng = np.random.default_rng(0)
     f4, w4, _ = _times("4x4", repeats, rng)
     f8, w8, _ = _times("8x8", max(5, repeats // 3), rng)
-    out = {
+    out: dict[str, Any] = {
         "settle_warm_4x4_s": w4,
         "settle_flat_4x4_s": f4,
         "settle_warm_8x8_s": w8,
@@ -65,8 +66,11 @@ def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
         "ratio_8x8_over_4x4_flat": f8 / f4,
     }
     if corot:
+        from twin.statics.corot import kernel_kind
+
         f4c, w4c, its = _times("4x4", 7, rng, corot=True)
         out.update({"settle_warm_4x4_corot_s": w4c, "settle_flat_4x4_corot_s": f4c,
+                    "corot_kernel": kernel_kind(),
                     "corot_over_superelement_warm_4x4": w4c / w4,
                     "newton_iterations_warm_4x4_corot_min": min(its["warm"]),
                     "newton_iterations_warm_4x4_corot_max": max(its["warm"]),

@@ -30,6 +30,7 @@ from control.errors import ConfigError, DeviceError
 from twin.actuation.field import FieldSpec
 from twin.samples import Sample
 from twin.statics import corot
+from twin.statics.ldl import LDL, Factors, Pattern
 from twin.statics.pieces import PIECE_MM, Pieces, build_pieces
 from twin.statics.solver import Assembler as SuperelementAssembler
 from twin.statics.solver import (
@@ -50,6 +51,8 @@ class CorotModel:
     n_dof: int
     node_dof: NDArray[np.int64]  # (K, 3) translation dofs of the nodes
     beam_of: NDArray[np.int64] = field(repr=False)  # (H,)
+    #: the tangents' sparsity pattern and the pool of their factorisations, made on first use
+    tangent: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
 
 def build_corot(
@@ -100,6 +103,15 @@ class Assembler(SuperelementAssembler):
     def __init__(self, red: CorotModel, data: dict[str, NDArray[np.float64]]):
         super().__init__(red, data)  # type: ignore[arg-type]
         self.data = data
+        if not red.tangent:
+            red.tangent["pattern"] = Pattern(self._rc[0], self._rc[1], red.n_dof)
+            red.tangent["factors"] = Factors()
+        self.pattern: Pattern = red.tangent["pattern"]
+        self.factors: Factors = red.tangent["factors"]
+
+    def factor(self, hmat: sp.csc_matrix) -> LDL | None:
+        """The LDL' factorisation of a tangent of this model (None where a pivot is zero)."""
+        return self.factors.factor(hmat)
 
     def energy(self, qg: NDArray[np.float64]) -> float:
         return float(corot.energies(self.gather(qg), self.data).sum())
@@ -116,8 +128,7 @@ class Assembler(SuperelementAssembler):
         energy_e, grad_e, hess_e = corot.terms(qe, self.data)
         n = self.red.n_dof
         grad = np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=n).astype(np.float64)
-        hmat = sp.csc_matrix((hess_e[self._okm], self._rc), shape=(n, n))
-        return float(energy_e.sum()), grad, hmat
+        return float(energy_e.sum()), grad, self.pattern.matrix(hess_e[self._okm])
 
     def mixed(self, qg: NDArray[np.float64], sig: NDArray[np.float64]) -> tuple[
             NDArray[np.float64], sp.csc_matrix, NDArray[np.float64], NDArray[np.float64]]:
@@ -126,18 +137,7 @@ class Assembler(SuperelementAssembler):
         _, grad_e, hess_e, d, jac = corot.mixed_terms(self.gather(qg), sig, self.data)
         n = self.red.n_dof
         grad = np.bincount(self.red.dof[self._ok], weights=grad_e[self._ok], minlength=n).astype(np.float64)
-        return grad, sp.csc_matrix((hess_e[self._okm], self._rc), shape=(n, n)), d, jac
-
-
-def _factor(hmat: sp.csc_matrix, pivot_thresh: float = 0.01) -> spla.SuperLU | None:
-    """LU of a symmetric tangent: symmetric ordering, diagonal pivots preferred (2-3x faster than
-    the default column ordering here, with a third of its fill; ``pivot_thresh`` 0: diagonal
-    pivots only, an LDL'); None when singular."""
-    try:
-        return spla.splu(hmat, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=pivot_thresh,
-                         options={"SymmetricMode": True})
-    except RuntimeError:
-        return None
+        return grad, self.pattern.matrix(hess_e[self._okm]), d, jac
 
 
 def _linear_stress(k: NDArray[np.float64], d: NDArray[np.float64], jac: NDArray[np.float64],
@@ -201,7 +201,7 @@ class _Point:
 
     q: NDArray[np.float64]
     sig: NDArray[np.float64]
-    lu: spla.SuperLU | None
+    lu: LDL | None
     jac: NDArray[np.float64] | None
     iterations: int
     step: float
@@ -229,7 +229,7 @@ def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Poin
     for it in range(1, CORRECTOR_ITER + 1):
         grad, hmat, d, jac = asm.mixed(q, sig)
         grad = grad - (1.0 - lam) * r0
-        lu = _factor(hmat)
+        lu = asm.factor(hmat)
         if lu is None:
             return None, it
         dq = np.asarray(lu.solve(-grad), dtype=np.float64)
@@ -302,42 +302,22 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
 MAX_FLIPS = 8
 
 
-def _ldl(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> spla.SuperLU | None:
-    """``lu`` if it pivoted on the diagonal (an LDL' factorisation: U = D L'), else an LDL' of
-    ``hmat`` anew; None when that fails too (singular, or off-diagonal pivots needed)."""
-    if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):
-        lu = _factor(hmat, pivot_thresh=0.0)
-        if lu is None or not np.array_equal(lu.perm_r, lu.perm_c):
-            return None
-    return lu
-
-
-def _positive_definite(lu: spla.SuperLU) -> bool:
-    """Whether an LDL' factorisation (``_ldl``) has only positive pivots (Sylvester's law of inertia)."""
-    return bool(np.all(lu.U.diagonal() > 0))
-
-
-def _unstable_direction(hmat: sp.csc_matrix, lu: spla.SuperLU | None = None) -> tuple[
-        NDArray[np.float64], float] | None:
+def _unstable_direction(hmat: sp.csc_matrix, lu: LDL | None = None) -> tuple[NDArray[np.float64], float] | None:
     """A direction of negative curvature of the tangent ``hmat`` and its curvature ``v'Hv / v'v``
-    (``lu`` the tangent's factorisation, if known), or None when it is positive definite (a stable
-    equilibrium). From an LDL' factorisation (``_ldl``: the negative pivots count the negative
-    eigenvalues, Sylvester's law of inertia) the direction is x = L'^-1 e_j for the most negative
-    pivot d_j (x' H x = d_j), sharpened to an eigenvector of a negative eigenvalue by shift-invert
-    Lanczos started from x, shifted to twice x's curvature (the most negative eigenvalue lies
-    below x's curvature; a shift far below it, as the pivot d_j often is, made Lanczos take
-    hundreds of solves), or x itself where that fails."""
-    lu = _ldl(hmat, lu)
+    (``lu`` the tangent's LDL' factorisation, if known), or None when it is positive definite (a
+    stable equilibrium; the negative pivots of the LDL' count the negative eigenvalues, Sylvester's
+    law of inertia). The direction is x = P' (I + L)^-T e_j for the most negative pivot d_j
+    (x' H x = d_j), sharpened to an eigenvector of a negative eigenvalue by shift-invert Lanczos
+    started from x, shifted to twice x's curvature (the most negative eigenvalue lies below x's
+    curvature; a shift far below it, as the pivot d_j often is, made Lanczos take hundreds of
+    solves), or x itself where that fails."""
+    lu = lu if lu is not None else Factors().factor(hmat)
     if lu is None:
         return None
-    u = lu.U.tocsr()
-    d = u.diagonal()
-    j = int(np.argmin(d))
-    if d[j] >= 0:
+    found = lu.pivot_direction()
+    if found is None:
         return None
-    e = np.zeros(len(d))  # a direction from the factorisation: U = D L', L' x = e_j
-    e[j] = d[j]
-    v = np.asarray(spla.spsolve_triangular(u, e, lower=False), dtype=np.float64)[lu.perm_c]
+    v = found[0]
     if not np.all(np.isfinite(v)):
         return None
     v = v / np.linalg.norm(v)
@@ -365,7 +345,7 @@ ESCAPE_DOUBLINGS = 10
 
 
 def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], hmat: sp.csc_matrix,
-            lu: spla.SuperLU | None) -> tuple[NDArray[np.float64], float] | None:
+            lu: LDL | None) -> tuple[NDArray[np.float64], float] | None:
     """The state downhill of an unstable equilibrium ``q`` of the homotopy at ``lam`` (``hmat``
     its tangent, ``lu`` the tangent's LU if known) and the negative curvature it left along, or
     None when it is stable or neutral.
@@ -374,8 +354,9 @@ def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.f
     (``_unstable_direction``), judged by the mixed energy (``_mixed_energy``: a straight move turns
     stiff ribbon pieces and stretches them to second order, which the true energy charges at the
     same order as the gain along ``v``, and which the descent that follows takes out again); the
-    largest dof moves from 1e-5 (mm or rad) and doubles while the mixed energy falls, at most
-    ESCAPE_DOUBLINGS times. A gain below NEUTRAL_MN_MM counts as neutral."""
+    largest dof moves from 1e-5 (mm or rad) and doubles while the mixed energy falls and the
+    linearisation holds (MISS_RATIO), at most ESCAPE_DOUBLINGS times. A gain below NEUTRAL_MN_MM
+    counts as neutral."""
     found = _unstable_direction(hmat, lu)
     if found is None:
         return None
@@ -396,7 +377,7 @@ def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.f
             trial = q + sign * a * v
             miss = deformation(trial) - d0 - sign * a * jv
             m = energy(trial) - 0.5 * float(np.einsum("hi,hij,hj->", miss, k, miss))
-            if m >= m_best:
+            if not m < m_best or float(np.abs(miss).max()) > MISS_RATIO * a * float(np.abs(jv).max()):
                 break
             best, m_best = trial, m
     return (best, curv) if m_best < e0 - NEUTRAL_MN_MM else None
@@ -411,15 +392,26 @@ def _mixed_energy(asm: Assembler, e_trial: float, trial: NDArray[np.float64], d:
     """The Hellinger-Reissner (mixed) energy (mN mm) of the state ``trial`` reached by the step
     ``dq`` with the pieces' stresses extrapolated linearly over it, ``sig = K (d + J dq)``:
     ``sum sig . d_trial - 1/2 sig K^-1 sig + loads = E(trial) - 1/2 sum a' K a`` with ``a`` the
-    part of the pieces' new deformation that the linearisation missed (``e_trial`` = ``E(trial)``).
+    part of the pieces' new deformation that the linearisation missed (``e_trial`` = ``E(trial)``);
+    +inf where ``a`` is not small against the linear part ``J dq`` (above MISS_RATIO of it), where
+    the linearisation, and with it the mixed energy, no longer describes the step.
     A straight step that turns a stiff ribbon piece stretches it to second order; in ``E`` that
     stretch costs ``1/2 a' K a``, and an energy test on ``E`` limited a descent along a soft,
     curved valley to steps of a few mrad (hundreds of iterations on the 4x4); the mixed energy,
     the descent's counterpart of the mixed tangent, does not charge it, and the next step takes
     the stretch out again."""
     _, d_new = corot.frames(asm.gather(trial), asm.data["chord"])
-    miss = d_new - d - np.einsum("hij,hj->hi", jac, asm.gather(dq))
+    lin = np.einsum("hij,hj->hi", jac, asm.gather(dq))
+    miss = d_new - d - lin
+    if not float(np.abs(miss).max()) <= MISS_RATIO * float(np.abs(lin).max()):
+        return np.inf
     return e_trial - 0.5 * float(np.einsum("hi,hij,hj->", miss, asm.data["k"], miss))
+
+
+#: the largest part of a step's deformation change that its linearisation may miss for the mixed
+#: energy to judge the step (a step of several rad once passed on it and sent a 4x4 descent far
+#: uphill in the true energy before it came back)
+MISS_RATIO = 0.1
 
 
 def _shift_past(curvature: float) -> float:
@@ -453,7 +445,6 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
     k = asm.data["k"]
     energy = _homotopy_energy(asm, r0, lam)
     e = energy(q)
-    eye = sp.identity(len(q), format="csc")
     mu, step, used = mu0, np.inf, 0
     steps: list[float] = []
     while used < max_iter:
@@ -461,8 +452,8 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
         grad = grad - (1.0 - lam) * r0
         used += 1
         if steps and _converged(steps, tol_mm):
-            lu0 = _ldl(hmat)
-            if lu0 is not None and _positive_definite(lu0):
+            lu0 = asm.factor(hmat)
+            if lu0 is not None and lu0.positive_definite():
                 dqn = np.asarray(lu0.solve(-grad), dtype=np.float64)
                 newton = float(np.abs(dqn).max())
                 if newton < max(10.0 * steps[-1], 10.0 * tol_mm, STALL_MM) or -0.5 * float(grad @ dqn) < NEUTRAL_MN_MM:
@@ -476,8 +467,8 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
                 sig, e = _stress(asm.data, asm.gather(q)), energy(q)
                 continue
         for _ in range(60):
-            lu = _factor((hmat + mu * eye).tocsc())
-            if lu is not None and np.array_equal(lu.perm_r, lu.perm_c) and _positive_definite(lu):
+            lu = asm.factor(asm.pattern.shifted(hmat, mu))
+            if lu is not None and lu.positive_definite():
                 dq = np.asarray(lu.solve(-grad), dtype=np.float64)
                 slope = float(grad @ dq)
                 if np.all(np.isfinite(dq)):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -237,7 +238,7 @@ class TangentCache:
     needs there (``extra``)."""
 
     def __init__(self) -> None:
-        self.lu: spla.SuperLU | None = None
+        self.lu: Any = None  # a SuperLU (superelements) or a twin.statics.ldl.LDL (corot)
         self.q: NDArray[np.float64] | None = None
         self.extra: dict[str, NDArray[np.float64]] = {}
 
