@@ -64,3 +64,15 @@ def test_live_factorisations_are_not_overwritten_by_later_ones():
     del first
     third = factors.factor(a1)  # reuses the first's solver: numeric refactorisation on the pattern
     assert np.abs(third.solve(b) - x1).max() < 1e-10 * np.abs(x1).max()
+
+
+def test_factors_on_a_pattern_cut_its_upper_triangle_as_scipy_does():
+    rng = np.random.default_rng(3)
+    rows, cols, n = _random_system(rng)
+    pat = Pattern(rows, cols, n)
+    a = pat.matrix(_values(rng, rows, cols, n, 0.5))
+    assert np.abs(pat.upper(a).toarray() - sp.triu(a).toarray()).max() == 0.0
+    b = rng.normal(size=n)
+    on, off = Factors(pat).factor(a), Factors().factor(a)
+    assert np.abs(on.solve(b) - off.solve(b)).max() < 1e-10 * np.abs(off.solve(b)).max()
+    assert on.negative_count() == off.negative_count() > 0

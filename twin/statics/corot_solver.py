@@ -105,7 +105,7 @@ class Assembler(SuperelementAssembler):
         self.data = data
         if not red.tangent:
             red.tangent["pattern"] = Pattern(self._rc[0], self._rc[1], red.n_dof)
-            red.tangent["factors"] = Factors()
+            red.tangent["factors"] = Factors(red.tangent["pattern"])
         self.pattern: Pattern = red.tangent["pattern"]
         self.factors: Factors = red.tangent["factors"]
 

@@ -43,11 +43,20 @@ class Pattern:
             raise ValueError("the tangent pattern lacks a diagonal entry (a dof no piece touches)")
         self.diagonal = diag
         self.nnz = len(uniq)
+        rows_u, cols_u = uniq % n, uniq // n
+        self.upper_entries = rows_u <= cols_u  # (column order is kept: still CSC)
+        self.upper_indices = self.indices[self.upper_entries]
+        self.upper_indptr = np.searchsorted(cols_u[self.upper_entries], np.arange(n + 1)).astype(np.int32)
 
     def matrix(self, values: F64) -> sp.csc_matrix:
         """The assembled matrix of the entries' ``values`` (in the order of ``rows, cols``)."""
         data = np.bincount(self.position, weights=values, minlength=self.nnz)
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+    def upper(self, mat: sp.csc_matrix) -> sp.csc_matrix:
+        """The upper triangle of ``mat`` (from :meth:`matrix`), as QDLDL reads it."""
+        return sp.csc_matrix((mat.data[self.upper_entries], self.upper_indices, self.upper_indptr),
+                             shape=(self.n, self.n))
 
     def shifted(self, mat: sp.csc_matrix, mu: float) -> sp.csc_matrix:
         """``mat + mu I`` on the same pattern (``mat`` from :meth:`matrix`)."""
@@ -93,20 +102,25 @@ class LDL:
 
 
 class Factors:
-    """LDL' factorisations of matrices on one pattern, each in its own pooled QDLDL solver."""
+    """LDL' factorisations of matrices on one pattern (``pattern``: the matrices come from its
+    :meth:`Pattern.matrix`, and their upper triangle is cut without a sparse conversion), each in
+    its own pooled QDLDL solver."""
 
-    def __init__(self) -> None:
+    def __init__(self, pattern: Pattern | None = None) -> None:
         self._free: list[qdldl.Solver] = []
+        self.pattern = pattern
 
     def factor(self, mat: sp.csc_matrix) -> LDL | None:
         """The factorisation of ``mat`` (symmetric, on the pattern of the earlier ones), or None
         where a pivot is zero (a singular or badly indefinite matrix)."""
         solver = self._free.pop() if self._free else None
+        on_pattern = self.pattern is not None and mat.nnz == self.pattern.nnz
+        a = self.pattern.upper(mat) if self.pattern is not None and on_pattern else sp.triu(mat, format="csc")
         try:
             if solver is None:
-                solver = qdldl.Solver(mat)
+                solver = qdldl.Solver(a, upper=True)
             else:
-                solver.update(mat)
+                solver.update(a, upper=True)
         except (ValueError, RuntimeError):
             return None  # (the solver's state is undefined now: it is dropped)
         ldl = LDL(solver, self._free)
