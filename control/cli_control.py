@@ -43,9 +43,6 @@ def register(sub: argparse._SubParsersAction) -> None:
             p.add_argument("--loops", action="store_true",
                            help="also run every scenario on the twin (ground truth; minutes)")
             p.add_argument("--scenarios", default="scenarios", help="folder of scenarios for --loops")
-        if part == "twin":
-            p.add_argument("--corot", action="store_true",
-                           help="also time the corotational model (sim.model=corot; minutes)")
         p.set_defaults(func=_bench)
 
 
@@ -83,8 +80,6 @@ def _bench(args: argparse.Namespace) -> int:
         raise ConfigError(f"bench {args.part}: {module_name} is not available yet ({exc})") from None
     if args.part == "control":
         return int(module.main(args.json, loops=args.loops, scenarios=args.scenarios))
-    if args.part == "twin":
-        return int(module.main(args.json, corot=args.corot))
     if not hasattr(module, "main"):
         raise ConfigError(f"bench {args.part}: {module_name} has no main(json) entry point")
     return int(module.main(args.json))

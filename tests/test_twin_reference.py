@@ -1,14 +1,15 @@
-"""The fast model against the fine MuJoCo reference (``twin/reference.py``).
+"""The twin's two models (the default corotational one, and the superelements) against the fine
+MuJoCo reference (``twin/reference.py``).
 
 The reference results are data (``tests/data/fine_reference*.json``), made by
 ``python -m twin.reference --out tests/data/fine_reference.json`` (single beams) and
 ``python -m twin.reference --what mesh --ds 0.1 --out tests/data/fine_reference_2x2.json``; the
 slow tests re-run parts of that script and check the data and the reference's own consistency.
 
-What holds, and what does not (README, "Where they disagree"): in the small-signal range the fast
-model matches the finest reference within a few %; at large deflection (≥ 5 mA on one beam) it is
-much too stiff, while the corotational model follows the fine beam and comes within 5.0-6.2% of
-the fine 2x2 mesh. The 5% criteria of the twin issue that do not hold are kept as strict xfails,
+What holds, and what does not (README, "Where they disagree"): in the small-signal range the
+superelement model matches the finest reference within a few %; at large deflection (≥ 5 mA on
+one beam) it is much too stiff, while the corotational model follows the fine beam and comes
+within 5.0-6.2% of the fine 2x2 mesh. The 5% criteria of the twin issue that do not hold are kept as strict xfails,
 so that the day a model meets them the suite says so.
 """
 
@@ -52,15 +53,15 @@ def test_reference_data_is_converged_and_refines_monotonically():
         assert all(b > a > 0 for a, b in itertools.pairwise(z))  # more current, more lift
 
 
-def test_fast_model_matches_the_fine_reference_in_the_small_signal_range():
+def test_superelement_model_matches_the_fine_reference_in_the_small_signal_range():
     ref = _beam_data()
     finest = ref[min(ref)]
     fast = fast_beam([0.05])
     assert fast[0.05] == pytest.approx(finest[0.05], rel=0.05)
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: the fast model is too stiff at large deflection (README)")
-def test_fast_model_within_5_percent_of_the_fine_reference_on_one_beam_up_to_27_5_mA():
+@pytest.mark.xfail(strict=True, reason="known gap: the superelement model is too stiff at large deflection (README)")
+def test_superelement_model_within_5_percent_of_the_fine_reference_on_one_beam_up_to_27_5_mA():
     ref = _beam_data()
     finest = ref[min(ref)]
     fast = fast_beam(sorted(finest))
@@ -68,8 +69,8 @@ def test_fast_model_within_5_percent_of_the_fine_reference_on_one_beam_up_to_27_
         assert fast[i] == pytest.approx(z, rel=0.05), f"{i} mA"
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: the fast model is too stiff at large deflection (README)")
-def test_fast_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
+@pytest.mark.xfail(strict=True, reason="known gap: the superelement model is too stiff at large deflection (README)")
+def test_superelement_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
     data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     fast = fast_mesh(data["sample"], [c["volts"] for c in data["cases"]])
     for case, f in zip(data["cases"], fast, strict=True):

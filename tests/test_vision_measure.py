@@ -229,7 +229,7 @@ def test_a_second_consistent_pairing_is_ruled_out_by_tracking_on_the_2x2_twin(tm
     from control.scenario import load_scenario
     from control.vision.calibration import load_calibration
 
-    scn = load_scenario(Path("scenarios/2x2_nonlinear_corot.toml"),
+    scn = load_scenario(Path("scenarios/2x2_nonlinear.toml"),
                         {"measurement.source": "vision", "sim.model": "superelement"})
     s = get_sample(scn.sample)
     plant = plants.open_plant(scn, "twin")

@@ -52,7 +52,7 @@ class SimSpec:
     gravity: bool = True
     chord_eps: float = float("inf")
     chord_post_ratio: float = 1.0
-    model: str = "superelement"
+    model: str = "corot"
     piece_mm: float = PIECE_MM
 
     def chord_law(self) -> ChordLaw:

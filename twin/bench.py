@@ -1,4 +1,4 @@
-"""``metatwin bench twin``: medians of the fast model's settle times (this machine)."""
+"""``metatwin bench twin``: medians of the twin models' settle times (this machine)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
     solve_static: Any
     if not corot:
         red, solve_static = build_reduced(sample, FieldSpec()), superelement_solve
-    else:  # JAX, imported only here; its kernels are compiled for this model's shapes before timing
+    else:  # its compiled kernels are built (or loaded) before timing
         from twin.statics import corot_solver
 
         red, solve_static = corot_solver.build_corot(sample, FieldSpec()), corot_solver.solve_static
@@ -52,30 +52,36 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
     return statistics.median(flat), statistics.median(warm), iterations
 
 
-def main(json_out: bool = False, repeats: int = 15, corot: bool = False) -> int:
-    """Superelement medians; with ``corot`` also the corotational model's (4x4, 7 drives)."""
+def main(json_out: bool = False, repeats: int = 15) -> int:
+    """Medians of the default (corotational) model's settle times under the issue's names, and
+    the superelement model's under ``..._superelement`` (4x4: ``repeats`` drives, 8x8: a third)."""
+    from twin.statics.corot import kernel_kind
+
     rng = np.random.default_rng(0)
-    f4, w4, _ = _times("4x4", repeats, rng)
-    f8, w8, _ = _times("8x8", max(5, repeats // 3), rng)
+    f4, w4, its = _times("4x4", repeats, rng, corot=True)
+    f8, w8, _ = _times("8x8", max(3, repeats // 3), rng, corot=True)
+    f4s, w4s, _ = _times("4x4", repeats, rng)
+    f8s, w8s, _ = _times("8x8", max(5, repeats // 3), rng)
     out: dict[str, Any] = {
+        "model": "corot",
+        "kernel": kernel_kind(),
         "settle_warm_4x4_s": w4,
         "settle_flat_4x4_s": f4,
         "settle_warm_8x8_s": w8,
         "settle_flat_8x8_s": f8,
         "ratio_8x8_over_4x4": w8 / w4,
         "ratio_8x8_over_4x4_flat": f8 / f4,
+        "newton_iterations_warm_4x4_min": min(its["warm"]),
+        "newton_iterations_warm_4x4_max": max(its["warm"]),
+        "newton_iterations_flat_4x4_min": min(its["flat"]),
+        "newton_iterations_flat_4x4_max": max(its["flat"]),
+        "settle_warm_4x4_superelement_s": w4s,
+        "settle_flat_4x4_superelement_s": f4s,
+        "settle_warm_8x8_superelement_s": w8s,
+        "settle_flat_8x8_superelement_s": f8s,
+        "ratio_8x8_over_4x4_superelement": w8s / w4s,
+        "corot_over_superelement_warm_4x4": w4 / w4s,
     }
-    if corot:
-        from twin.statics.corot import kernel_kind
-
-        f4c, w4c, its = _times("4x4", 7, rng, corot=True)
-        out.update({"settle_warm_4x4_corot_s": w4c, "settle_flat_4x4_corot_s": f4c,
-                    "corot_kernel": kernel_kind(),
-                    "corot_over_superelement_warm_4x4": w4c / w4,
-                    "newton_iterations_warm_4x4_corot_min": min(its["warm"]),
-                    "newton_iterations_warm_4x4_corot_max": max(its["warm"]),
-                    "newton_iterations_flat_4x4_corot_min": min(its["flat"]),
-                    "newton_iterations_flat_4x4_corot_max": max(its["flat"])})
     emit_figures(out, json_out)
     return 0
 

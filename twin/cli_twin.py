@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -121,20 +122,24 @@ def _settle(args: argparse.Namespace) -> int:
 def _response(args: argparse.Namespace) -> int:
     from twin.backend import open_twin
     from twin.dynamics import Damping, step_response
+    from twin.overrides import parse_assignments
 
     cfg = _config(args)
     volts = parse_volts(args.volts, cfg.sample.n_ports)
     before = parse_volts(args.from_volts, cfg.sample.n_ports)
     damping = Damping() if args.zeta is None else Damping(zeta=args.zeta)
+    # the time response is the superelement model's (with mass); the corotational model, the
+    # default for statics, has none: asked for by name, it is refused (twin.dynamics)
+    sim = cfg.sim if "sim.model" in parse_assignments(args.set) else dataclasses.replace(cfg.sim, model="superelement")
     twin = open_twin(cfg.sample, field=cfg.field, perturbation=cfg.perturbation, camera=cfg.camera,
-                     sim=cfg.sim)  # the twin's own network and condensed model (nothing rendered)
+                     sim=sim)  # the twin's own network and condensed model (nothing rendered)
     a = twin.network.current_matrix
     for v in (before, volts):
         check_limits(v, twin.limits, a, cfg.sample.n_ports)
     t0 = time.perf_counter()
     r = step_response(twin.reduced, a @ before, a @ volts, args.duration_ms, args.dt_ms, damping)
     out = {
-        "sample": cfg.sample.name, "nodes": list(cfg.sample.node_names), "zeta": damping.zeta,
+        "sample": cfg.sample.name, "model": sim.model, "nodes": list(cfg.sample.node_names), "zeta": damping.zeta,
         "f1_hz": r.f1_hz, "rise90_ms": r.rise90_ms, "settle5_ms": r.settle5_ms,
         "final_dz_mm": r.final_dz_mm.tolist(), "t_ms": r.t_ms.tolist(),
         "node_dz_mm": r.node_dz_mm.round(6).tolist(), "wall_s": time.perf_counter() - t0,
