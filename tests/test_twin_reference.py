@@ -137,7 +137,7 @@ def test_corotational_model_follows_the_fine_2x2_mesh():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.5% apart along different load "
+@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.25% apart along different load "
                                        "paths at 3 V (README)")
 def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
     from twin.fidelity import path_spread

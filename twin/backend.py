@@ -41,9 +41,10 @@ class SimSpec:
     update of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off;
     ``chord_eps`` / ``chord_post_ratio``: the chord-stretch law (:mod:`twin.statics.chord`; the
     default ``inf`` is the exact chord stretch; ``0.0027`` / ``0.001`` is the softening law fitted to
-    the fine reference, see the README); ``model``: ``superelement`` (two small-rotation
-    superelements per segment, fast) or ``corot`` (corotational pieces of ``piece_mm`` arc length,
-    geometrically exact, much slower: :mod:`twin.statics.corot_solver`)."""
+    the fine reference, see the README); ``model``: ``corot`` (the default: corotational pieces of
+    ``piece_mm`` arc length, geometrically exact, :mod:`twin.statics.corot_solver`) or
+    ``superelement`` (two small-rotation superelements per segment: ~4x faster, too stiff at large
+    deflection; the only one with a time response)."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3
@@ -86,7 +87,7 @@ class TwinBackend:
         common: dict[str, Any] = {"cut": p.cut, "point_masses": p.point_masses, "node_joint": self.sim.node_joint,
                   "ds_mm": self.sim.ds_mm, "gravity": self.sim.gravity}
         if self.sim.model == "corot":
-            from twin.statics import corot_solver  # JAX, only for this model
+            from twin.statics import corot_solver  # (JAX and its compiled kernels: only for this model)
 
             self.reduced: Any = corot_solver.build_corot(self.sample, self.field_spec, piece_mm=self.sim.piece_mm,
                                                          **common)

@@ -446,6 +446,9 @@ def compile_piecewise(name: str, fn: Callable[..., Any], example: Sequence[Any],
         if not built:
             warnings.warn(f"ckernel: {cc} could not compile {name}; JAX computes it", stacklevel=2)
             return None
+    # OpenMP threads that wait sleep rather than spin (libgomp reads this once, when it loads):
+    # spinning threads of several processes on a 2-core machine slowed every one of them
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         lib = ctypes.CDLL(lib_path)
         n_out = int(open(n_out_path).read())

@@ -347,7 +347,7 @@ ESCAPE_DOUBLINGS = 10
 def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.float64], hmat: sp.csc_matrix,
             lu: LDL | None) -> tuple[NDArray[np.float64], float] | None:
     """The state downhill of an unstable equilibrium ``q`` of the homotopy at ``lam`` (``hmat``
-    its tangent, ``lu`` the tangent's LU if known) and the negative curvature it left along, or
+    its tangent, ``lu`` the tangent's LDL' if known) and the negative curvature it left along, or
     None when it is stable or neutral.
 
     Downhill is along the straight line ``q + a v`` from the negative-curvature direction ``v``
@@ -432,9 +432,10 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
     corrector) keeps the stiff ribbon pieces that a step turns from passing for stretched, which
     made a descent on the exact tangent crawl for hundreds of iterations in curved valleys; the
     shift ``mu`` (first ``mu0``) makes every step a descent: it grows (x4) until ``H_mix + mu I``
-    is positive definite (the inertia of its LDL') and the step passes an Armijo test on the true
-    energy, and shrinks (/3) after every accepted step, so that the steps become the corrector's
-    Newton steps near a minimum. Where the steps have settled (``_converged`` on every dof), the
+    is positive definite (the inertia of its LDL') and the step passes an Armijo test on the mixed
+    energy (``_mixed_energy``: the true energy less the second-order stretch that the straight
+    step gave the pieces it turned), and shrinks (/3) after every accepted step, so that the steps
+    become the corrector's Newton steps near a minimum. Where the steps have settled (``_converged`` on every dof), the
     unshifted tangent decides: positive definite, the state is a minimum when its Newton step is
     settled too, or gains less than NEUTRAL_MN_MM (a flat valley), else the shift hid a soft
     mode and the descent goes on with the smallest shift; indefinite, the state is a saddle, left
