@@ -251,12 +251,9 @@ def _kernel(name: str, fn: Any, example: tuple[Any, ...]) -> ckernel.Kernel | No
     return _KERNELS[name]
 
 
-def _one(data: dict[str, F64]) -> dict[str, F64]:
-    return {k: np.asarray(v[0]) for k, v in data.items()}
-
-
 def _packed(data: dict[str, F64]) -> F64:
-    """The per-piece data flattened in ``jax.tree`` order (sorted keys), (H, n); the last few kept."""
+    """The per-piece data flattened in ``jax.tree`` order (sorted keys), (H, n); the last few are
+    kept, by the identity of their dict (a solve's data is made once and never changed)."""
     for d, arr in _PACKED:
         if d is data:
             return arr
@@ -294,10 +291,6 @@ def _compiled(name: str, fn: Any, example: tuple[Any, ...], data: dict[str, F64]
     return _kernel(name, fn, example)
 
 
-def _mixed_one(qe: Any, sig: Any, p: dict[str, Any]) -> tuple[Any, ...]:
-    return _piece_terms(qe, sig, p)
-
-
 _Z12 = np.zeros(12)
 
 
@@ -319,7 +312,7 @@ def gradients(qe: F64, data: dict[str, F64]) -> F64:
 
 def terms(qe: F64, data: dict[str, F64]) -> tuple[F64, F64, F64]:
     """Energies (H,), gradients (H, 12) and exact Hessians (H, 12, 12) of all pieces."""
-    k = _compiled("corot_mixed", _mixed_one, (_Z12, _Z12, _EXAMPLE), data)
+    k = _compiled("corot_mixed", _piece_terms, (_Z12, _Z12, _EXAMPLE), data)
     if k is None:
         e, g, h = _exact_all(qe, data)
         return np.asarray(e), np.asarray(g), np.asarray(h)
@@ -331,7 +324,7 @@ def terms(qe: F64, data: dict[str, F64]) -> tuple[F64, F64, F64]:
 def mixed_terms(qe: F64, sig: F64, data: dict[str, F64]) -> tuple[F64, ...]:
     """Energies (H,), gradients (H, 12), mixed tangents (H, 12, 12) for the piece stresses ``sig``
     (H, 12), local deformations (H, 12) and their Jacobians (H, 12, 12): see ``_piece_terms``."""
-    k = _compiled("corot_mixed", _mixed_one, (_Z12, _Z12, _EXAMPLE), data)
+    k = _compiled("corot_mixed", _piece_terms, (_Z12, _Z12, _EXAMPLE), data)
     if k is None:
         return tuple(np.asarray(x) for x in _terms_all(qe, sig, data))
     return _split(k(qe, sig, _packed(data)), ((), (12,), (12, 12), (12,), (12, 12)))
