@@ -24,7 +24,7 @@ HAVE_CC = ckernel._compiler() is not None
 def _small(x, p):
     """Exercises the evaluator's rules: select_n, comparisons, atan2, sqrt/sin/cos, integer_pow,
     dot_general with batch and contracting dims, reduce_sum, scatter and scatter-add, slicing,
-    concatenation, broadcasting, a nested jit."""
+    concatenation, broadcasting, a nested jit, a non-finite constant."""
     m = x[:6].reshape(2, 3)
     r = jnp.where(x[0] < 0.3, jnp.sin(x[1]) * x[2] ** 3, jnp.cos(x[1]) / (1.0 + x[2] ** 2))
     a = jnp.arctan2(x[3], x[4] + 2.0) + jnp.sqrt(1.0 + x[5] ** 2)
@@ -32,7 +32,8 @@ def _small(x, p):
     out = jnp.zeros((3, 3)).at[0, :].set(x[:3]).at[1:, 1:].add(p["t"][0, :2, :2] * x[6])
     inner = jax.jit(lambda u: jnp.concatenate([u, u[::-1] * 2.0]))(x[6:8])
     grad = jax.grad(lambda u: jnp.sum(u**2 * jnp.sin(u)))(x)
-    return r + a, bat, out, m.sum(axis=1), inner, grad
+    far = jnp.where(x[7] > 50.0, jnp.inf, x[7])  # an infinite constant in the C source
+    return r + a, bat, out, m.sum(axis=1), inner, grad, far
 
 
 @pytest.mark.skipif(not HAVE_CC, reason="no C compiler on the PATH: the JAX functions are used")

@@ -338,6 +338,8 @@ def _c_source(graph: _Graph, outputs: list[_Node], name: str, n_groups: int) -> 
 
     def ref(n: _Node) -> str:
         if n.op == "c":
+            if not math.isfinite(n.val):
+                return "NAN" if math.isnan(n.val) else ("INFINITY" if n.val > 0 else "(-INFINITY)")
             return f"({n.val!r})"
         if n.op == "in":
             group, index = n.val
