@@ -54,8 +54,11 @@ def truth_measure(frame: Frame) -> Reading:
     return Reading(dz, np.ones(dz.shape, dtype=bool))
 
 
-def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, reference_frames: int = 4) -> Measure:
-    """A stereo measure against a flat reference: resets ``backend``, captures ``reference_frames``
+def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, reference_frames: int = 4,
+                   flat_from: Backend | None = None) -> Measure:
+    """A stereo measure against a flat reference: resets ``flat_from`` (default ``backend``: the
+    same device; another twin where the plant's perturbation came after the reference, seen by
+    the same cameras), captures ``reference_frames``
     frames of the flat state and averages them into the reference (its noise would otherwise bias
     every later measurement of a node the same way), and returns ``measure(frame)`` built on
     ``control.vision``: node displacements (mm) along the sample normal; nodes that are not found,
@@ -73,8 +76,9 @@ def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, 
     if reference_frames < 1:
         raise ConfigError(f"vision measure: reference_frames must be >= 1, got {reference_frames}")
     cal = load_calibration(calibration_path)
-    backend.reset()
-    flats = [backend.capture() for _ in range(reference_frames)]
+    source = backend if flat_from is None else flat_from
+    source.reset()
+    flats = [source.capture() for _ in range(reference_frames)]
     ref = make_reference(average_images([f.left for f in flats]), average_images([f.right for f in flats]),
                          cal, sample)
 

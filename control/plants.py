@@ -144,17 +144,45 @@ def calibration_for(scn: Scenario, backend: str, out_dir: Path) -> Path:
     return dest
 
 
-def make_measure(source: str, scn: Scenario, backend: Backend, calibration: Path | None) -> Measure:
+def make_measure(source: str, scn: Scenario, backend: Backend, calibration: Path | None,
+                 flat_from: Backend | None = None) -> Measure:
     """A ``measure(frame)`` for ``backend``: ground truth (``source = "truth"``), or the stereo
-    pipeline against a flat reference frame captured on ``backend`` after a reset (as the twin's
-    ground truth is relative to its own 0 V state)."""
+    pipeline against a flat reference frame captured after a reset on ``flat_from`` (default
+    ``backend``; as the twin's ground truth is relative to the same 0 V state)."""
     if source == "truth":
         return truth_measure
     from control.measurement import vision_measure
 
     if calibration is None:
         raise ConfigError("measurement.source = 'vision' needs a calibration")
-    return vision_measure(backend, get_sample(scn.sample), calibration)
+    return vision_measure(backend, get_sample(scn.sample), calibration, flat_from=flat_from)
+
+
+def twin_of(backend: Any) -> Any | None:
+    """The twin behind ``backend`` (itself, or inside a TruthOnly or HIL wrapper), or None (a rig)."""
+    for _ in range(3):
+        if hasattr(backend, "zero_from") and hasattr(backend, "rest_node_z_mm"):
+            return backend
+        backend = getattr(backend, "inner", None) or getattr(backend, "plant", None)
+        if backend is None:
+            return None
+    return None
+
+
+def perturb_after_reference(scn: Scenario, plant: Backend, reference: Backend) -> Backend | None:
+    """Where the scenario's mass or cut comes after the reference (``perturbation.after_reference``)
+    and both ``plant`` and ``reference`` are twins: measure the plant's truth from the intact
+    reference's 0 V state, and return the backend to capture the flat reference frame on (the
+    intact one); else None (the plant's own 0 V state is the reference: the magnet shift leaves
+    the 0 V state as it is, with no current)."""
+    p = scn.perturbation
+    if not (p.after_reference and (p.mass_mg > 0 or p.cut)) or reference is plant:
+        return None
+    tp, tr = twin_of(plant), twin_of(reference)
+    if tp is None or tr is None:
+        return None
+    tp.zero_from(tr.rest_node_z_mm())
+    return reference
 
 
 class TruthOnly:

@@ -132,6 +132,7 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
         make_measure,
         open_plant,
         open_twin_for,
+        perturb_after_reference,
         scenario_feasible_set,
     )
 
@@ -159,7 +160,8 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
             try:
                 cal = calibration_for(scn, backend, folder) if "vision" in (
                     scn.measurement.source, scn.model.source) else None
-                measure = make_measure(scn.measurement.source, scn, plant_backend, cal)
+                flat_from = perturb_after_reference(scn, plant_backend, reference)
+                measure = make_measure(scn.measurement.source, scn, plant_backend, cal, flat_from=flat_from)
                 model_measure = (measure if reference is plant_backend and scn.model.source == scn.measurement.source
                                  else make_measure(scn.model.source, scn, reference, cal))
                 log.text(f"scenario {scn.name} on {backend}: {scn.description}")

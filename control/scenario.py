@@ -64,12 +64,16 @@ class FieldConfig:
 @dataclass(frozen=True)
 class PerturbationConfig:
     """Applied to the plant only: an added mass (mg) on one beam at ``mass_at`` (0..1 of its
-    length), and beams cut open (names ``row<r>.<k>`` / ``col<c>.<k>``)."""
+    length), and beams cut open (names ``row<r>.<k>`` / ``col<c>.<k>``). ``after_reference``: the
+    mass or cut comes after the flat reference frame and the 0 V zero were taken on the intact
+    sample, as in the paper, so its sag counts in every measurement (twin and HIL; on the rig the
+    reference is what the device shows when the run starts)."""
 
     mass_mg: float = number(0.0, 0.0, 1000.0)
     mass_beam: str = ""
     mass_at: float = number(0.5, 0.0, 1.0)
     cut: tuple[str, ...] = ()
+    after_reference: bool = True
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from control.plants import TruthOnly, open_twin_for
@@ -99,3 +100,28 @@ def test_stereo_measured_run_agrees_with_the_truth(tmp_path):
         assert abs(row["max_abs_error"] - row["true_max_abs_error"]) < 0.003  # 54 um on 18 mm
     bro = run.summary["controllers"][1]
     assert bro["true_max_abs_error"] < 0.02 and bro["evaluations"] <= 10
+
+
+def test_a_mass_added_after_the_reference_counts_its_sag(tmp_path):
+    """``perturbation.after_reference`` (the default): the plant's truth is measured from the
+    intact sample's 0 V state, so at 0 V the mass's sag shows; without it, the plant's own 0 V
+    state is the zero. The magnet shift (no current at 0 V) keeps the plant's own zero."""
+    from control.plants import perturb_after_reference
+
+    over = {"measurement.source": "truth", "perturbation.mass_mg": "0.5", "perturbation.mass_beam": "row0.1"}
+    for after in (True, False):
+        scn = load_scenario(SCENARIOS / "2x2_nonlinear.toml",
+                            {**over, "perturbation.after_reference": str(after).lower()})
+        with TruthOnly(open_twin_for(scn, perturbed=True)) as plant, \
+                TruthOnly(open_twin_for(scn, perturbed=False)) as reference:
+            flat_from = perturb_after_reference(scn, plant, reference)
+            plant.reset()
+            dz = plant.capture().truth_dz_mm
+            if after:
+                assert flat_from is reference
+                sag = plant.inner.rest_node_z_mm() - reference.inner.rest_node_z_mm()
+                assert np.allclose(dz, sag) and sag.min() < -0.05  # the mass pulls its nodes down
+            else:
+                assert flat_from is None and np.abs(dz).max() < 1e-9
+    scn = load_scenario(SCENARIOS / "4x4_magnet_shift.toml", {"measurement.source": "truth"})
+    assert perturb_after_reference(scn, object(), object()) is None

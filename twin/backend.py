@@ -101,6 +101,7 @@ class TwinBackend:
         self._tangent = TangentCache()
         self._q_ref = self._solve(self.reduced, zero, tol_mm=self.sim.tol_mm, cache=self._tangent).q
         self._q = self._q_ref.copy()
+        self._z_zero: NDArray[np.float64] | None = None  # (K,) node heights the truth is measured from
         self._volts = np.zeros(self.sample.n_ports)
         self._current = zero
         self.last = SettleStats()
@@ -171,9 +172,24 @@ class TwinBackend:
         return np.c_[self.sample.node_xy_mm, np.zeros(self.sample.n_nodes)] + u
 
     def node_dz_mm(self) -> NDArray[np.float64]:
-        """(K,) out-of-plane node displacement from the 0 V state (mm), node order."""
+        """(K,) out-of-plane node displacement from the 0 V state (mm), node order (from the heights
+        given to :meth:`zero_from`, if any)."""
         dof = self.reduced.node_dof[:, 2]
-        return np.asarray(self._q[dof] - self._q_ref[dof])
+        zero = self._q_ref[dof] if self._z_zero is None else self._z_zero
+        return np.asarray(self._q[dof] - zero)
+
+    def rest_node_z_mm(self) -> NDArray[np.float64]:
+        """(K,) node heights (mm, sample frame) of this twin's 0 V state."""
+        return np.asarray(self._q_ref[self.reduced.node_dof[:, 2]], dtype=float).copy()
+
+    def zero_from(self, rest_z_mm: NDArray[np.float64]) -> None:
+        """Measure the true displacements from these 0 V node heights (K,) (mm) instead of this
+        twin's own: another twin's, the intact sample's, when a perturbation came after the
+        reference was taken."""
+        z = np.asarray(rest_z_mm, dtype=float)
+        if z.shape != (self.sample.n_nodes,) or not np.all(np.isfinite(z)):
+            raise ConfigError(f"zero_from: expected {self.sample.n_nodes} finite node heights, got shape {z.shape}")
+        self._z_zero = z.copy()
 
     @property
     def _camera(self) -> CameraSpec:
