@@ -6,7 +6,8 @@ Gflop/s. This module traces the *unbatched* function to a jaxpr, evaluates the j
 scalars (every array element one node of an expression graph, hash-consed so that equal
 subexpressions are one node, constants folded so that the zeros and ones of forward-mode
 derivatives prune themselves away), and writes the graph as one C function of scalar
-statements, which a C compiler turns into code 4x faster than XLA's here. The C is generated
+statements, which a C compiler turns into code several times faster than XLA's here
+(``METATWIN_KERNEL=jax metatwin bench twin`` against ``metatwin bench twin``). The C is generated
 from the JAX reference each time the reference changes (the cache key hashes the source), so
 there is no second implementation to keep in step; ``tests/test_twin_corot.py`` checks the
 compiled kernels against JAX.
@@ -476,10 +477,11 @@ def _build(name: str, fn: Callable[..., Any], example: Sequence[Any], lib_path: 
             offset += a.size
             sym.append(a)
         args.extend(sym)
-    outs = _Evaluator(graph).run(closed.jaxpr, closed.consts, args)
+    evaluator = _Evaluator(graph)
+    outs = evaluator.run(closed.jaxpr, closed.consts, args)
     flat: list[_Node] = []
     for o in outs:
-        flat.extend(_Evaluator(graph).obj(o).ravel().tolist())
+        flat.extend(evaluator.obj(o).ravel().tolist())
     src = _c_source(graph, flat, name, len(example))
     os.makedirs(os.path.dirname(lib_path), exist_ok=True)
     with tempfile.TemporaryDirectory(dir=os.path.dirname(lib_path)) as tmp:

@@ -362,7 +362,7 @@ def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.f
         return None
     down, curv = found
     energy = _homotopy_energy(asm, r0, lam)
-    chord, k = asm.data["chord"], asm.data["k"]
+    chord = asm.data["chord"]
 
     def deformation(x: NDArray[np.float64]) -> NDArray[np.float64]:
         return corot.frames(asm.gather(x), chord)[1]
@@ -375,9 +375,8 @@ def _escape(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.f
     for sign in (1.0, -1.0):
         for a in 1e-5 * 2.0 ** np.arange(ESCAPE_DOUBLINGS + 1):
             trial = q + sign * a * v
-            miss = deformation(trial) - d0 - sign * a * jv
-            m = energy(trial) - 0.5 * float(np.einsum("hi,hij,hj->", miss, k, miss))
-            if not m < m_best or float(np.abs(miss).max()) > MISS_RATIO * a * float(np.abs(jv).max()):
+            m = _mixed_energy(asm, energy(trial), trial, d0, sign * a * jv)
+            if not m < m_best:
                 break
             best, m_best = trial, m
     return (best, curv) if m_best < e0 - NEUTRAL_MN_MM else None
@@ -388,20 +387,20 @@ def _homotopy_energy(asm: Assembler, r0: NDArray[np.float64], lam: float) -> Any
 
 
 def _mixed_energy(asm: Assembler, e_trial: float, trial: NDArray[np.float64], d: NDArray[np.float64],
-                  jac: NDArray[np.float64], dq: NDArray[np.float64]) -> float:
-    """The Hellinger-Reissner (mixed) energy (mN mm) of the state ``trial`` reached by the step
-    ``dq`` with the pieces' stresses extrapolated linearly over it, ``sig = K (d + J dq)``:
+                  lin: NDArray[np.float64]) -> float:
+    """The Hellinger-Reissner (mixed) energy (mN mm) of the state ``trial``, reached from
+    deformations ``d`` (H, 12) by a step whose linearised deformation change is ``lin`` (H, 12)
+    (``J dq``), with the pieces' stresses extrapolated linearly over it, ``sig = K (d + lin)``:
     ``sum sig . d_trial - 1/2 sig K^-1 sig + loads = E(trial) - 1/2 sum a' K a`` with ``a`` the
     part of the pieces' new deformation that the linearisation missed (``e_trial`` = ``E(trial)``);
-    +inf where ``a`` is not small against the linear part ``J dq`` (above MISS_RATIO of it), where
-    the linearisation, and with it the mixed energy, no longer describes the step.
+    +inf where ``a`` is not small against ``lin`` (above MISS_RATIO of it), where the
+    linearisation, and with it the mixed energy, no longer describes the step.
     A straight step that turns a stiff ribbon piece stretches it to second order; in ``E`` that
     stretch costs ``1/2 a' K a``, and an energy test on ``E`` limited a descent along a soft,
     curved valley to steps of a few mrad (hundreds of iterations on the 4x4); the mixed energy,
     the descent's counterpart of the mixed tangent, does not charge it, and the next step takes
     the stretch out again."""
     _, d_new = corot.frames(asm.gather(trial), asm.data["chord"])
-    lin = np.einsum("hij,hj->hi", jac, asm.gather(dq))
     miss = d_new - d - lin
     if not float(np.abs(miss).max()) <= MISS_RATIO * float(np.abs(lin).max()):
         return np.inf
@@ -476,7 +475,8 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
                     trial = q + dq
                     e_trial = energy(trial)
                     # (a step whose predicted gain is below the energy's round-off passes as it is)
-                    if _mixed_energy(asm, e_trial, trial, d, jac, dq) <= e + 1e-4 * slope or (
+                    lin = np.einsum("hij,hj->hi", jac, asm.gather(dq))
+                    if _mixed_energy(asm, e_trial, trial, d, lin) <= e + 1e-4 * slope or (
                             -slope <= 1e-13 * max(abs(e), 1.0)):
                         break
             mu *= 4.0

@@ -4,11 +4,11 @@ Every tangent of a corotational model has the same pattern (the pieces' dofs do 
 the pattern is built once (:class:`Pattern`: the assembled matrix's CSC arrays and where each
 piece entry goes) and each tangent only sums its values into it. The factorisation is QDLDL's
 (the ``qdldl`` package, from the OSQP project): an LDL' with an AMD ordering and no pivoting,
-whose numeric refactorisation on a known pattern skips the ordering and the symbolic analysis.
-On the 4x4 (7104 dofs) it takes 2.1 ms where SciPy's SuperLU, which orders and analyses anew
-every time, takes 7.5 ms, for the same answers to 1e-11; and its D gives the inertia (the
-count of negative eigenvalues, Sylvester's law) that the stability checks need, where SuperLU
-gives it only when it happened to pivot on the diagonal.
+whose numeric refactorisation on a known pattern skips the ordering and the symbolic analysis
+that SciPy's SuperLU repeats every time; and its D gives the inertia (the count of negative
+eigenvalues, Sylvester's law) that the stability checks need, where SuperLU gives it only when
+it happened to pivot on the diagonal (``tests/test_twin_ldl.py`` checks solves and inertia
+against dense ones).
 
 A factorisation lives in a QDLDL solver of a small pool (:class:`Factors`): it keeps its solver
 for as long as it is referenced (a load-path point, a warm start's cache), and the solver goes
@@ -114,8 +114,8 @@ class Factors:
         """The factorisation of ``mat`` (symmetric, on the pattern of the earlier ones), or None
         where a pivot is zero (a singular or badly indefinite matrix)."""
         solver = self._free.pop() if self._free else None
-        on_pattern = self.pattern is not None and mat.nnz == self.pattern.nnz
-        a = self.pattern.upper(mat) if self.pattern is not None and on_pattern else sp.triu(mat, format="csc")
+        pat = self.pattern
+        a = pat.upper(mat) if pat is not None and mat.nnz == pat.nnz else sp.triu(mat, format="csc")
         try:
             if solver is None:
                 solver = qdldl.Solver(a, upper=True)
