@@ -6,11 +6,17 @@ so ``C @ 1 = 0`` on the physical device and the affine form around an operating 
 (default: every port at mid-range, which is flat, ``u0 = 0``) is the same model with the
 operating point written out. Its rank is at most P - 1 for that reason.
 
-Two identification methods, both measuring through the backend and an injected ``measure``:
+Three identification methods, all measuring through the backend and an injected ``measure``:
 
 - ``"lsq"`` (default): least squares ``u = a + C V`` on random feasible probes spread over the
-  whole drive range, the analogue of the paper's linear regression on FEA results over 0–4 V. It
-  averages the nonlinearity over the range that the targets use; ``n_probes`` >= P + 1.
+  whole drive range. It averages the nonlinearity over the range that the targets use;
+  ``n_probes`` >= P + 1.
+- ``"sweep"``: the paper's characterisation (Fig. 1c, "linear regression on the FEA results" in
+  the actuation range 0–4 V): each port alone is swept over ``sweep_points`` levels up to the top
+  of the range (or of the current limit), the others at the bottom, and ``u = a + C V`` is fitted
+  by least squares on those single-port drives (1 + P x sweep_points evaluations). A target that
+  needs many ports at once drives the beams harder than any single-port sweep did, so on a sample
+  that stiffens this model over-predicts there (the paper's 2x2).
 - ``"central"``: central differences ``(u(v0 + h e_j) - u(v0 - h e_j)) / 2h`` around ``v0``
   (2P + 1 evaluations): the local tangent, exact for a linear plant.
 """
@@ -29,7 +35,7 @@ from control.errors import ConfigError
 from control.evaluate import MeasuredPlant
 from control.feasible import FeasibleSet
 
-METHODS = ("lsq", "central")
+METHODS = ("lsq", "sweep", "central")
 
 
 @dataclass(frozen=True)
@@ -128,12 +134,42 @@ def identify_lsq(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, 
     n = n_probes or 3 * p
     if n < p + 1:
         raise ConfigError(f"model.n_probes must be at least P + 1 = {p + 1}, got {n}")
+    probes = [rng.uniform(feasible.lower_v, feasible.upper_v, p) for _ in range(n)]
+    return _regress(plant, feasible, sample_name, probes, "lsq")
+
+
+def identify_sweep(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, *,
+                   sweep_points: int = 4) -> LinearModel:
+    """C by least squares ``u = a + C V`` on single-port sweeps: port j at ``sweep_points`` levels
+    evenly spaced up to the upper bound (or the level at which a beam reaches the current limit,
+    if lower), every other port at the lower bound, plus the all-lower state; the paper's Fig. 1c
+    characterisation."""
+    if sweep_points < 1:
+        raise ConfigError(f"model.sweep_points must be >= 1, got {sweep_points!r}")
+    rest = np.full(feasible.n_ports, feasible.lower_v)
+    probes = [rest]
+    per_volt_ma = np.abs(feasible.current_matrix_ma_per_v).max(axis=0)  # (P,) largest beam current per V
+    for j in range(feasible.n_ports):
+        top = min(feasible.upper_v, feasible.lower_v + (1.0 - 1e-9) * feasible.max_current_ma / per_volt_ma[j])
+        for level in np.linspace(feasible.lower_v, top, sweep_points + 1)[1:]:
+            v = rest.copy()
+            v[j] = level
+            probes.append(v)
+    return _regress(plant, feasible, sample_name, probes, "sweep")
+
+
+def _regress(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, probes: list[NDArray[np.float64]],
+             method: str) -> LinearModel:
+    """Measure ``probes`` (each projected onto ``feasible`` by the plant) and fit ``u = a + C V``
+    per node on the probes where that node was valid."""
+    p = feasible.n_ports
     volts, dz, valid = [], [], []
-    for _ in range(n):
-        ev = plant.evaluate(rng.uniform(feasible.lower_v, feasible.upper_v, p), kind="probe")
+    for probe in probes:
+        ev = plant.evaluate(probe, kind="probe")
         volts.append(ev.applied_v)
         dz.append(ev.dz_mm)
         valid.append(ev.valid)
+    n = len(probes)
     v = np.array(volts)
     y = np.array(dz)
     ok = np.array(valid)
@@ -148,14 +184,17 @@ def identify_lsq(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, 
         coef, *_ = np.linalg.lstsq(design[rows], y[rows, i], rcond=None)
         a[i], c[i] = coef[0], coef[1:]
     v0 = feasible.centre_v
-    return LinearModel(sample_name, c, v0, a + c @ v0, "lsq", plant.n_evaluations, _now())
+    return LinearModel(sample_name, c, v0, a + c @ v0, method, plant.n_evaluations, _now())
 
 
 def identify(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, method: str, *,
-             rng: np.random.Generator, step_v: float = 0.5, n_probes: int = 0) -> LinearModel:
+             rng: np.random.Generator, step_v: float = 0.5, n_probes: int = 0,
+             sweep_points: int = 4) -> LinearModel:
     """Dispatch on ``method`` (one of :data:`METHODS`)."""
     if method == "lsq":
         return identify_lsq(plant, feasible, sample_name, rng=rng, n_probes=n_probes)
+    if method == "sweep":
+        return identify_sweep(plant, feasible, sample_name, sweep_points=sweep_points)
     if method == "central":
         return identify_central(plant, feasible, sample_name, step_v=step_v)
     raise ConfigError(f"model.method: unknown '{method}'; choose one of: {', '.join(METHODS)}")

@@ -79,7 +79,7 @@ def get_model(scn: Scenario, reference: Backend, measure: Measure, feasible: Fea
     ident = MeasuredPlant(reference, measure, feasible, np.zeros(sample.n_nodes), sample.length_mm,
                           name="identify")
     return identify(ident, feasible, sample.name, scn.model.method, rng=rng,
-                    step_v=scn.model.step_v, n_probes=scn.model.n_probes)
+                    step_v=scn.model.step_v, n_probes=scn.model.n_probes, sweep_points=scn.model.sweep_points)
 
 
 def run_controller(name: str, plant: MeasuredPlant, scn: Scenario, model: LinearModel,

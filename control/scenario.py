@@ -12,7 +12,8 @@ line naming the file, the key, the bad value and what is allowed. The layout::
     [field]        tesla, angle_deg, model ("uniform" | "magnet"), dx_mm, dy_mm, dtheta_deg
     [perturbation] mass_mg, mass_beam, mass_at, cut = ["row1.2"]   (the plant only)
     [target]       shape, amplitude (fraction of L) | file (node displacements, .json/.csv)
-    [model]        method ("lsq" | "central"), n_probes, step_v, source ("truth" | "vision"), file
+    [model]        method ("lsq" | "sweep" | "central"), n_probes, sweep_points, step_v,
+                   source ("truth" | "vision"), file
     [measurement]  source ("vision" | "truth"), calibration (path)
     [limits]       min_volts, max_volts, max_current_ma, current_margin
     [experiment]   max_iterations, stop_fraction, fd_step_v
@@ -87,8 +88,9 @@ class TargetConfig:
 class ModelConfig:
     """How C is obtained: identified on the unperturbed plant (``method``, ``source``) or loaded."""
 
-    method: str = choice("lsq", ("lsq", "central"))
+    method: str = choice("lsq", ("lsq", "sweep", "central"))
     n_probes: int = number(0, 0, 10_000)
+    sweep_points: int = number(4, 1, 100)
     step_v: float = number(0.5, 0.001, 2.0)
     source: str = choice("truth", ("truth", "vision"))
     file: str = ""

@@ -16,7 +16,7 @@ from test_control_fake import FakePlant, true_coupling
 
 from control.backend import Limits
 from control.broyden import BroydenConfig, broyden_update, run_broyden
-from control.coupling import LinearModel, identify_central, identify_lsq, load_model, save_model
+from control.coupling import LinearModel, identify_central, identify_lsq, identify_sweep, load_model, save_model
 from control.errors import ConfigError
 from control.evaluate import MeasuredPlant
 from control.experiment import ExperimentConfig, central_pair, flat_loss, run_experiment
@@ -53,7 +53,8 @@ def test_lsq_and_central_identify_a_linear_plant_exactly():
     fs = fset()
     lsq = identify_lsq(plant_on(fake), fs, "4x4", rng=np.random.default_rng(0))
     central = identify_central(plant_on(fake), fs, "4x4")
-    for m in (lsq, central):
+    sweep = identify_sweep(plant_on(fake), fs, "4x4")
+    for m in (lsq, central, sweep):
         assert np.allclose(m.c_mm_per_v, fake.c, atol=1e-9)
         v = np.linspace(0.3, 3.1, 16)
         assert np.allclose(m.predict_mm(v), fake.shape_mm(v), atol=1e-9)
@@ -62,8 +63,30 @@ def test_lsq_and_central_identify_a_linear_plant_exactly():
     assert lsq.rank() == central.rank() == true_rank <= 15
     s = np.linalg.svd(fake.c, compute_uv=False)
     assert lsq.condition() == pytest.approx(s[0] / s[true_rank - 1], rel=1e-6)
-    assert lsq.n_evaluations == 48 and central.n_evaluations == 33
+    assert lsq.n_evaluations == 48 and central.n_evaluations == 33 and sweep.n_evaluations == 1 + 16 * 4
     assert f"rank {true_rank}" in lsq.describe()
+
+
+def test_sweep_drives_one_port_at_a_time_and_over_predicts_a_stiffening_plant():
+    """The paper's characterisation: each probe is the all-0 V state with one port raised (at most
+    to the current limit); on a stiffening plant a drive of many ports at once moves less
+    than the single-port sweeps predict."""
+    fs = fset()
+    stiff = FakePlant(alpha=0.1, scale_mm=2.0, gain=3.0)
+    model = identify_sweep(plant_on(stiff), fs, "4x4", sweep_points=3)
+    applied = stiff.applied
+    assert len(applied) == 1 + 16 * 3
+    assert np.all(applied[0] == fs.lower_v)
+    raised = [np.flatnonzero(v > fs.lower_v) for v in applied[1:]]
+    assert all(len(r) == 1 for r in raised) and [int(r[0]) for r in raised] == [j for j in range(16) for _ in range(3)]
+    assert all(fs.is_feasible(v) for v in applied)  # a level past the current limit is lowered to it
+    assert min(v.max() for v in applied[1:]) > 1.0 and max(v.max() for v in applied) < 4.0 + 1e-12
+    stiff = FakePlant(alpha=0.1, scale_mm=2.0, gain=3.0)
+    k = int(np.argmax(np.clip(stiff.c, 0.0, None).sum(axis=1)))
+    v = fs.shrink(np.where(stiff.c[k] > 0, 4.0, 0.0))  # every port that lifts node k, at once
+    assert model.predict_mm(v)[k] > 1.2 * stiff.shape_mm(v)[k] > 0.0
+    with pytest.raises(ConfigError, match="sweep_points"):
+        identify_sweep(plant_on(FakePlant()), fs, "4x4", sweep_points=0)
 
 
 def test_lsq_refuses_too_few_probes():
