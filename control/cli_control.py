@@ -57,7 +57,7 @@ def _run(args: argparse.Namespace) -> int:
     scn = load_scenario(args.scenario, parse_assignments(args.set))
     out = run_scenario(scn, backend=args.backend, rig_address=args.rig,
                        out_dir=Path(args.out) if args.out else None,
-                       progress=None if args.quiet else sys.stderr)
+                       progress=None if args.quiet else sys.stderr, pause=ask_operator)
     if args.json:
         print(json.dumps({**out.summary, "rrd": str(out.rrd)}, indent=1))
     else:
@@ -66,6 +66,17 @@ def _run(args: argparse.Namespace) -> int:
             print(f"model-driven inverse: {out.summary['model']['message']}")
         print(f"recording: {out.rrd}")
     return 0
+
+
+def ask_operator(step: str) -> None:
+    """Wait for the operator to make ``step`` on the rig (Enter on stdin); no answer aborts."""
+    print(f"rig: the reference and C are taken on the intact sample. Now {step}; then press Enter "
+          "(Ctrl-C aborts; the device stays at 0 V).", file=sys.stderr, flush=True)
+    try:
+        input()
+    except EOFError:
+        raise ConfigError("rig: the run waits for the operator's perturbation and stdin gave no answer; "
+                          "run it from a terminal") from None
 
 
 BENCH_MODULES = {"control": "control.bench", "twin": "twin.bench", "vision": "control.vision.bench",

@@ -93,15 +93,16 @@ def open_plant(scn: Scenario, backend: str, rig_address: str = "") -> Backend:
     """The plant the loops drive: ``twin``, ``hil`` (the twin behind the emulated rig) or ``rig``."""
     if backend == "twin":
         return open_twin_for(scn, perturbed=True)
-    sample = get_sample(scn.sample)
-    cut_matrix = build_network(sample, cut=scn.perturbation.cut).current_matrix
+    # the backend's own current check covers the intact and the cut network (rows stacked), since
+    # a cut made after the reference leaves the device intact while C is identified
+    guard = scenario_feasible_set(scn).current_matrix_ma_per_v
     if backend == "hil":
         try:
             from rig.hil import open_hil
         except ImportError as exc:
             raise ConfigError(f"backend 'hil' is not available ({exc})") from None
         twin = open_twin_for(scn, perturbed=True)
-        return open_hil(twin, scn.sample, limits=limits_of(scn), current_matrix_ma_per_v=cut_matrix,
+        return open_hil(twin, scn.sample, limits=limits_of(scn), current_matrix_ma_per_v=guard,
                         **dict(scn.hil))
     if backend == "rig":
         if not rig_address:
@@ -116,7 +117,7 @@ def open_plant(scn: Scenario, backend: str, rig_address: str = "") -> Backend:
             raise ConfigError(f"{scn.path}: key 'hil.cameras' is empty; allowed: a camera replay folder "
                               "for --backend rig")
         return open_rig(rig_address, scn.sample, str(cameras), limits=limits_of(scn),
-                        current_matrix_ma_per_v=cut_matrix, **opts)
+                        current_matrix_ma_per_v=guard, **opts)
     raise ConfigError(f"--backend: unknown '{backend}'; choose one of: {', '.join(BACKENDS)}")
 
 

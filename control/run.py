@@ -10,6 +10,11 @@ the model-driven inverse once; then, each after a reset of the plant, run the co
 - ``hybrid``: the same loop from the model-driven voltages;
 - ``broyden``: the model-seeded, Broyden-corrected loop from the model-driven voltages.
 
+On the real rig the perturbation is the operator's to make (:func:`operator_step`): the run takes
+the flat reference frame and identifies C on the intact, centred sample, sets the device to 0 V and
+asks (``pause``) for the magnet shift, the mass or the cut before the controllers start. With
+``perturbation.after_reference = false`` the loops' flat frame is taken after that step instead.
+
 The run folder holds ``run.rrd`` (streamed as it goes), ``scenario.json`` (resolved),
 ``coupling.json``, ``calibration.yml`` (when the stereo pipeline measures) and ``summary.json``.
 """
@@ -20,6 +25,7 @@ import datetime as _dt
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TextIO
@@ -29,6 +35,7 @@ import numpy as np
 from control.backend import Backend, Frame
 from control.broyden import run_broyden
 from control.coupling import LinearModel, identify, load_model, save_model
+from control.errors import ConfigError
 from control.evaluate import Evaluation, MeasuredPlant
 from control.experiment import LoopResult, run_experiment
 from control.feasible import FeasibleSet
@@ -118,13 +125,32 @@ def result_row(res: LoopResult, sample: Sample, target: np.ndarray) -> dict[str,
     return row
 
 
+def operator_step(scn: Scenario, backend: str) -> str:
+    """What the operator must do to the real device between the reference and the loops ("" when
+    nothing: not the rig, or no perturbation). On the twin and HIL the plant twin carries it."""
+    if backend != "rig":
+        return ""
+    p, f = scn.perturbation, scn.field
+    steps = []
+    if f.dx_mm or f.dy_mm or f.dtheta_deg:
+        steps.append(f"shift the sample in the magnet by dx = {f.dx_mm:g} mm, dy = {f.dy_mm:g} mm, "
+                     f"dtheta = {f.dtheta_deg:g} deg")
+    if p.mass_mg > 0:
+        steps.append(f"hang {p.mass_mg:g} mg on beam {p.mass_beam} at {p.mass_at:g} of its length")
+    if p.cut:
+        steps.append(f"cut beam{'s' if len(p.cut) > 1 else ''} {', '.join(p.cut)} open")
+    return "; ".join(steps)
+
+
 def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "", out_dir: Path | None = None,
                  progress: TextIO | None = sys.stderr, plant: Backend | None = None,
-                 reference: Backend | None = None) -> RunOutput:
+                 reference: Backend | None = None, pause: Callable[[str], None] | None = None) -> RunOutput:
     """Run every controller of ``scn`` on ``backend``; write the run folder; return the summary.
 
     ``plant``/``reference`` inject ready backends (tests, notebooks) instead of opening ``backend``;
-    the caller then owns them (the run closes neither).
+    the caller then owns them (the run closes neither). ``pause(step)`` returns once the operator
+    has made the perturbation ``step`` on the rig (:func:`operator_step`); a rig scenario with a
+    perturbation and no ``pause`` is refused before anything is opened.
     """
     from control.plants import (
         calibration_for,
@@ -138,6 +164,10 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
 
     if plant is None:
         check_backend(scn, backend, rig_address)
+    step = operator_step(scn, backend)
+    if step and pause is None:
+        raise ConfigError(f"{scn.path}: the perturbation is the operator's on the rig ({step}); "
+                          "run it from `metatwin run`, which asks for it, or leave it out with --set")
     sample = get_sample(scn.sample)
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%d-%H%M%S")
     folder = Path(out_dir) if out_dir is not None else Path("runs") / f"{scn.name}-{stamp}"
@@ -161,14 +191,25 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
                 cal = calibration_for(scn, backend, folder) if "vision" in (
                     scn.measurement.source, scn.model.source) else None
                 flat_from = perturb_after_reference(scn, plant_backend, reference)
-                measure = make_measure(scn.measurement.source, scn, plant_backend, cal, flat_from=flat_from)
-                model_measure = (measure if reference is plant_backend and scn.model.source == scn.measurement.source
+                # on the rig without after_reference the loops' flat frame waits for the operator
+                late_flat = bool(step) and not scn.perturbation.after_reference
+                measure = None if late_flat else make_measure(scn.measurement.source, scn, plant_backend, cal,
+                                                              flat_from=flat_from)
+                model_measure = (measure if measure is not None and reference is plant_backend
+                                 and scn.model.source == scn.measurement.source
                                  else make_measure(scn.model.source, scn, reference, cal))
                 log.text(f"scenario {scn.name} on {backend}: {scn.description}")
                 model = get_model(scn, reference, model_measure, feasible, sample, rng)
             finally:
                 if owned:
                     reference.close()
+            if step and pause is not None:
+                plant_backend.reset()  # 0 V while the operator works
+                log.text(f"operator: {step} (the device is at 0 V)")
+                pause(step)
+                log.text("operator: done")
+            if measure is None:
+                measure = make_measure(scn.measurement.source, scn, plant_backend, cal)
             save_model(model, folder / "coupling.json")
             log.text(model.describe())
             inverse = solve_inverse(model, target, sample.length_mm, feasible)

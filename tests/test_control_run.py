@@ -135,3 +135,43 @@ def test_cli_run_on_the_twin_prints_the_json_summary(tmp_path):
     for row in summary["controllers"]:
         assert KEYS <= set(row) and 0 <= row["max_abs_error"] < 0.5 and row["wall_s"] > 0
     assert "[broyden] evaluation 1" in res.stderr  # progress on stderr
+
+
+def test_on_the_rig_the_operator_perturbs_after_the_reference_and_c(tmp_path):
+    """A rig run of a perturbed scenario: C is identified on the intact device first, then the
+    device is set to 0 V and the operator is asked for the mass (and the magnet shift); the
+    controllers start only after the answer. Without someone to ask, it is refused up front."""
+    from control.errors import ConfigError
+    from control.run import operator_step
+
+    scn = load_scenario(ROOT / "scenarios" / "4x4_mass.toml",
+                        {"measurement.source": "truth", "controllers": '["model"]',
+                         "field.dx_mm": "8.0"})
+    step = operator_step(scn, "rig")
+    assert "mg on beam row" in step and "dx = 8 mm" in step
+    assert operator_step(scn, "twin") == operator_step(scn, "hil") == ""
+    plant = FakePlant()
+    asked: list[tuple[str, int, bool]] = []
+    run = run_scenario(scn, backend="rig", out_dir=tmp_path / "rig", progress=None, plant=plant,
+                       pause=lambda s: asked.append((s, len(plant.applied), bool(np.all(plant.volts == 0)))))
+    assert asked == [(step, 48, True)]  # after the 48 identification probes, at 0 V
+    assert len(plant.applied) == 48 + 1  # then the model-driven evaluation
+    assert run.summary["controllers"][0]["controller"] == "model"
+    untouched = FakePlant()
+    with pytest.raises(ConfigError, match="operator"):
+        run_scenario(scn, backend="rig", out_dir=tmp_path / "refused", progress=None, plant=untouched)
+    assert untouched.applied == [] and not (tmp_path / "refused").exists()
+
+
+def test_the_cli_asks_the_operator_on_stderr_and_refuses_a_closed_stdin(monkeypatch, capsys):
+    import io
+
+    from control.cli_control import ask_operator
+    from control.errors import ConfigError
+
+    monkeypatch.setattr(sys, "stdin", io.StringIO("\n"))
+    ask_operator("cut beam row1.2 open")
+    assert "cut beam row1.2 open" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "stdin", io.StringIO(""))
+    with pytest.raises(ConfigError, match="stdin"):
+        ask_operator("cut beam row1.2 open")
