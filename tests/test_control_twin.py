@@ -56,18 +56,14 @@ def test_broyden_corrects_the_magnet_shift_within_ten_evaluations(tmp_path):
 
 
 PAPER = ["4x4_baseline", "4x4_magnet_shift", "4x4_mass", "4x4_cut", "2x2_nonlinear"]
-#: the 2x2's finding (model-driven ~8%) does not hold on the twin: its 2x2 is nearly linear over
-#: the dome's range on the exact model, as the fine 2x2 is (README, "The closed loop")
-_NOT_REPRODUCED = pytest.mark.xfail(strict=True, reason="known gap: the twin's 2x2 is not nonlinear enough "
-                                    "for the paper's ~8% model-driven error (README)")
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", [n if not n.startswith("2x2") else pytest.param(n, marks=_NOT_REPRODUCED)
+@pytest.mark.parametrize("name", [n if n.startswith("2x2") else pytest.param(n, marks=pytest.mark.slow)
                                   for n in PAPER])
 def test_scenario_reproduces_the_papers_finding(name, tmp_path):
-    """Model-driven clearly worse than the measured loops on the perturbed and nonlinear samples;
-    the experiment-driven loop within 3% (1% on the 2x2); Broyden < 2% in <= 10 evaluations."""
+    """Model-driven clearly worse than the measured loops on the perturbed and nonlinear samples
+    (on the 2x2 at least 5% of L, the paper ~8%); the experiment-driven loop within 3% (1% on the
+    2x2); Broyden < 2% in <= 10 evaluations. (The 2x2 takes ~20 s: in the fast set.)"""
     rows = run_truth(name, tmp_path)
     model, exp, hyb, bro = (rows[c] for c in ("model", "experiment", "hybrid", "broyden"))
     assert exp["max_abs_error"] < (0.01 if name.startswith("2x2") else 0.03)
@@ -75,17 +71,10 @@ def test_scenario_reproduces_the_papers_finding(name, tmp_path):
     assert bro["evaluations"] <= 10 and bro["max_abs_error"] < 0.02
     if name != "4x4_baseline":
         assert model["max_abs_error"] > 2 * exp["max_abs_error"], (model["max_abs_error"], exp["max_abs_error"])
-    if not name.startswith("2x2"):  # (where the model is right, Broyden stops at its first evaluation)
+    if name.startswith("2x2"):
+        assert model["max_abs_error"] > 0.05 and bro["max_abs_error"] < 0.01
+    else:  # (where the model is right, Broyden stops at its first evaluation)
         assert exp["evaluations"] > 10 * bro["evaluations"]
-
-
-@pytest.mark.slow
-def test_the_2x2_loops_reach_the_dome_within_1_percent(tmp_path):
-    """What holds of the 2x2 scenario on the twin: every loop within 1% of L, Broyden in <= 10
-    evaluations (the paper: the measured loop < 1%)."""
-    rows = run_truth("2x2_nonlinear", tmp_path)
-    assert all(r["max_abs_error"] < 0.01 for r in rows.values()), {c: r["max_abs_error"] for c, r in rows.items()}
-    assert rows["broyden"]["evaluations"] <= 10
 
 
 @pytest.mark.slow

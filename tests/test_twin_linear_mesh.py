@@ -62,8 +62,9 @@ def test_the_linear_mesh_obeys_superposition_and_flips_with_the_current():
     a = build_network(s).current_matrix
     i1, i2 = a @ np.asarray(DRIVES_2X2[0]), a @ np.asarray(DRIVES_2X2[1])
     u1, u2 = linear_node_dz_mm(s, i1), linear_node_dz_mm(s, i2)
-    assert linear_node_dz_mm(s, i1 + 2 * i2) == pytest.approx(u1 + 2 * u2, abs=1e-9)
-    assert linear_node_dz_mm(s, -i1) == pytest.approx(-u1, abs=1e-12)
+    scale = np.abs(u1).max() + 2 * np.abs(u2).max()
+    assert np.abs(linear_node_dz_mm(s, i1 + 2 * i2) - (u1 + 2 * u2)).max() < 1e-9 * scale  # (a sparse solve)
+    assert np.abs(linear_node_dz_mm(s, -i1) + u1).max() < 1e-12 * scale
     assert np.abs(u1).max() > 1.0  # 1 V: several mm in the linear limit (the sample is soft)
 
 

@@ -100,3 +100,27 @@ def test_magnet_field_centre_and_shift():
     shifted = FieldSpec(model="magnet", dx_mm=8, dy_mm=12, dtheta_deg=15)
     b1 = field_at(shifted, np.zeros((1, 3)))[0]
     assert abs(np.linalg.norm(b1) - 0.224) > 0.01  # a displaced sample sees another field
+
+
+def test_the_2x2_nonlinear_sample_stiffens_and_defeats_a_linear_fit():
+    """The issue's linearity check, on the default (corotational) model: u = C V fitted on random
+    drives leaves a clearly larger error on the 2x2 than on the 4x4 (2.0% of L, slow test below);
+    the 2x2's response to one drive direction stiffens ~3x over the range."""
+    from twin.fidelity import linearity, response_curve
+
+    lin = linearity("2x2-nonlinear", n_fit=20, n_test=10, piece_mm=0.7)
+    assert lin["unsettled_drives"] == 0 and lin["max_abs_u_over_l"] > 0.2
+    assert lin["max_abs_error"] > 0.04  # 40 + 20 drives: 6.6%
+    curve = response_curve("2x2-nonlinear", scales=(0.05, 0.9))
+    assert curve[0]["u_per_scale_mm"] > 2.5 * curve[1]["u_per_scale_mm"]
+    assert curve[1]["max_current_ma"] < 27.5
+
+
+@pytest.mark.slow
+def test_the_4x4_is_nearly_linear_over_the_papers_range_and_the_2x2_is_not():
+    from twin.fidelity import linearity
+
+    four = linearity("4x4", n_fit=40, n_test=20, piece_mm=0.7)
+    two = linearity("2x2-nonlinear", n_fit=40, n_test=20, piece_mm=0.7)
+    assert four["max_abs_u_over_l"] > 0.2 and four["max_abs_error"] < 0.03  # "a few % of L": 2.0%
+    assert two["max_abs_error"] > 2 * four["max_abs_error"]

@@ -9,7 +9,7 @@ slow tests re-run parts of that script and check the data and the reference's ow
 What holds, and what does not (README, "Where they disagree"): in the small-signal range the
 superelement model matches the finest reference within a few %; at large deflection (≥ 5 mA on
 one beam) it is much too stiff, while the corotational model follows the fine beam and comes
-within 5.0-6.2% of the fine 2x2 mesh. The 5% criteria of the twin issue that do not hold are kept as strict xfails,
+within 5% of the fine 2x2 mesh (3.6-4.9%). The 5% criteria of the twin issue that do not hold are kept as strict xfails,
 so that the day a model meets them the suite says so.
 """
 
@@ -42,7 +42,7 @@ def test_mesh_reference_is_converged_and_its_gravity_sag_matches_the_fast_model(
     s = get_sample(data["sample"])
     red = build_reduced(s, FieldSpec())
     sag = solve_static(red, np.zeros(len(s.beams))).q[red.node_dof[:, 2]]
-    assert sag == pytest.approx(np.array(data["base_z_mm"]), rel=0.03)  # -0.269 vs -0.266 mm
+    assert sag == pytest.approx(np.array(data["base_z_mm"]), rel=0.03)  # -0.377 vs -0.367 mm
 
 
 def test_reference_data_is_converged_and_refines_monotonically():
@@ -124,21 +124,16 @@ def _corot_mesh_errors() -> tuple[float, ...]:
                  for c, f in zip(data["cases"], fast, strict=True))
 
 
-@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 is 5.0-6.2% from the fine 2x2 at ds 0.1 mm, "
-                                       "which is itself stiff by up to 12% on one beam (README)")
 def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_mesh():
+    """README: 4.9%, 3.6%, 3.6% of the fine case's largest displacement (the corotational model
+    moving the more, as the fine rods do when refined); the superelements are ~3.5x too stiff on
+    the same cases (the xfail above)."""
     assert max(_corot_mesh_errors()) <= 0.05
 
 
-def test_corotational_model_follows_the_fine_2x2_mesh():
-    """What holds today (README: 5.0%, 5.0%, 6.2% of the largest displacement), kept from
-    regressing; the superelements are 20-45% off on the same cases (the xfail above them)."""
-    assert max(_corot_mesh_errors()) <= 0.07
-
-
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.25% apart along different load "
-                                       "paths at 3 V (README)")
+@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.2% apart along different load "
+                                       "paths at 2 V (README)")
 def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
     from twin.fidelity import path_spread
 

@@ -218,8 +218,8 @@ def test_device_twin_frames_amid_the_rods() -> None:
 def test_a_second_consistent_pairing_is_ruled_out_by_tracking_on_the_2x2_twin(tmp_path) -> None:
     """On the 2x2 scenario's twin near flat, a left and a right match of different features can
     pair into a second consistent height 3.5 mm away, so the full-range search flags a node
-    'found twice' in some noise realisations (in the scenario runs: n1_1 or n1_0 in most frames,
-    and the experiment loop stalled at 6.2%). The loop's measure
+    'found twice' (on this serpentine every node of the flat frame; on the former one n1_1 or n1_0
+    in most frames of the scenario runs, where the experiment loop stalled at 6.2%). The loop's measure
     (``control.measurement.vision_measure``) searches each node within track_mm of its last valid
     position and counts only pairings inside that range: every node is measured."""
     from pathlib import Path
@@ -247,7 +247,10 @@ def test_a_second_consistent_pairing_is_ruled_out_by_tracking_on_the_2x2_twin(tm
             reading = loop_measure(frame)
             assert reading.valid.all(), volts
             assert np.abs(reading.dz_mm - frame.truth_dz_mm).max() < 0.1, volts  # noise: ~0.03-0.06 mm here
-            assert untracked.n_valid >= s.n_nodes - 1  # (untracked, a node may come back 'found twice')
+            # the full-range search never returns the wrong pairing as valid: it flags the node
+            ok = untracked.valid
+            assert np.abs(untracked.dz_mm[ok] - frame.truth_dz_mm[ok]).max(initial=0.0) < 0.1, volts
+            assert all(r.startswith("marker found twice") for r, v in zip(untracked.reasons, ok, strict=True) if not v)
     finally:
         plant.close()
 

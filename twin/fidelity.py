@@ -7,7 +7,8 @@ Prints the figures the README quotes in "Where they disagree" and "Linearity":
 - the ``2x2-nonlinear`` mesh (gravity on, and off): node heights against
   ``tests/data/fine_reference_2x2.json``;
 - linearity: C by least squares on 60 random drives within the limits, max and RMS error of
-  u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2.
+  u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2;
+- the corotational 2x2's stiffening: its largest node height with the W and N ports at 4 s V.
 
 ``--chord-eps`` / ``--chord-post-ratio`` select the chord law (default: exact; the softening law
 of the README is ``--chord-eps 0.0027 --chord-post-ratio 0.001``). The same beam and mesh cases
@@ -112,6 +113,30 @@ def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_
             "max_abs_u_over_l": float(np.abs(ua).max() / s.sample.length_mm), "unsettled_drives": failed}
 
 
+#: the drive scales of :func:`response_curve`: the ports given at 4 s V, the others at 0 V
+CURVE_SCALES = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+
+
+def response_curve(sample_name: str, sides: str = "WN", scales: tuple[float, ...] = CURVE_SCALES,
+                   piece_mm: float = corot_solver.PIECE_MM) -> list[dict[str, float]]:
+    """The corotational model's largest node height (mm, from the 0 V state) with every port of
+    ``sides`` (e.g. ``"WN"``: all W and N ports) at 4 s V and the rest at 0 V, along the scales in
+    order (warm starts), with the largest beam current (mA): the stiffening of a sample."""
+    s = get_sample(sample_name)
+    red, solve = _model(s, True, None, piece_mm)
+    a = build_network(s).current_matrix
+    direction = np.array([4.0 if name[0] in sides else 0.0 for name in s.port_names])
+    q0 = solve(red, np.zeros(len(s.beams))).q
+    nodes = red.node_dof[:, 2]
+    q, out = q0, []
+    for sc in scales:
+        i = a @ (sc * direction)
+        q = solve(red, i, q).q
+        u = float(np.abs(q[nodes] - q0[nodes]).max())
+        out.append({"scale": sc, "max_current_ma": float(np.abs(i).max()), "max_u_mm": u, "u_per_scale_mm": u / sc})
+    return out
+
+
 def path_spread(sample_name: str, volts: list[float], n_paths: int = 6, seed: int = 0,
                 piece_mm: float = corot_solver.PIECE_MM) -> dict[str, float]:
     """Largest spread (mm, and fraction of the largest node displacement) of the corotational
@@ -167,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
         for row, c in zip(out["mesh"], fast_mesh(mesh["sample"], vs, piece_mm=args.piece_mm), strict=True):
             row[f"corot_{args.piece_mm:g}mm_mm"] = c.tolist()
         out["corot_path_spread_2x2_3V"] = path_spread(mesh["sample"], vs[1], piece_mm=args.piece_mm)
+        out["corot_response_curve_2x2"] = response_curve(mesh["sample"], piece_mm=args.piece_mm)
     out["linearity"] = {name: linearity(name, law) for name in ("4x4", "2x2-nonlinear")}
     for name in filter(None, args.corot_linearity.split(",")):
         out["linearity"][f"{name} corot"] = linearity(name, n_fit=40, n_test=20, piece_mm=args.piece_mm)
@@ -186,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
         ps = out["corot_path_spread_2x2_3V"]
         print(f"corot 2x2 at {vs[1]}: node heights reached along 7 load paths spread by {ps['spread_mm']:.4f} mm"
               f" ({100 * ps['spread_over_max_u']:.1f}% of the largest)")
+    for row in out.get("corot_response_curve_2x2", []):
+        print(f"corot 2x2, W and N ports at {4 * row['scale']:.1f} V ({row['max_current_ma']:.1f} mA): largest node "
+              f"{row['max_u_mm']:.3f} mm, {row['u_per_scale_mm']:.2f} mm per unit scale")
     for name, lin in out["linearity"].items():
         print(f"linearity {name}: max |e| {100 * lin['max_abs_error']:.2f}% L, RMS {100 * lin['rms_error']:.2f}% L"
               f" (largest |u| {100 * lin['max_abs_u_over_l']:.1f}% L; {lin['unsettled_drives']} drives did not settle)")

@@ -185,11 +185,14 @@ def single_beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5,
             "cases": cases}
 
 
-#: voltage vectors of the 2x2 mesh reference (port order W0 W1 E0 E1 S0 S1 N0 N1)
+#: voltage vectors of the 2x2 mesh reference (port order W0 W1 E0 E1 S0 S1 N0 N1): drives that
+#: lift every node and so pull every segment taut, where the corotational 2x2 settles within
+#: 1-1.5% along different load paths; drives of one row and one column leave the other segments
+#: slack, and there its wide legs have several stable states (README, "Where they disagree")
 MESH_VOLTS_2X2: tuple[tuple[float, ...], ...] = (
-    (1.5, 0, 0, 0, 1.5, 0, 0, 0),
-    (3.0, 0, 0, 0, 3.0, 0, 0, 0),
-    (2.0, 0, 0, 2.0, 0, 0, 0, 0),
+    (1.0, 1.0, 0, 0, 0, 0, 1.0, 1.0),
+    (2.0, 2.0, 0, 0, 0, 0, 2.0, 2.0),
+    (2.0, 1.0, 0, 0, 0, 0, 2.0, 1.0),
 )
 
 

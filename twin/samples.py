@@ -256,7 +256,7 @@ PRESETS: dict[str, Sample] = {
     "8x8": _preset("8x8", GeometrySpec(8, 8, 22.4, 22.4), lead_mm=0.2, turn_radius_mm=0.13,
                    n_turns=7, width_mm=1.9),
     "2x2-nonlinear": _preset("2x2-nonlinear", GeometrySpec(2, 2, 25.0, 25.0), lead_mm=0.6,
-                             turn_radius_mm=0.3, n_turns=5, width_mm=1.6, envelope_slope=0.6),
+                             turn_radius_mm=0.3, n_turns=2, width_mm=3.5, envelope_slope=0.6),
     "3x3-optical": _preset("3x3-optical", GeometrySpec(3, 3, 14.8, 14.8, patch_mm=2.0),
                            lead_mm=1.1, turn_radius_mm=0.15, n_turns=3, width_mm=2.0),
     "1x8-beams": _preset("1x8-beams", GeometrySpec(8, 1, 10.4, 20.6, column_beams=False),
