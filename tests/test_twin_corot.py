@@ -205,3 +205,37 @@ def test_time_response_refuses_the_corotational_model_with_a_clear_error():
     zero = np.zeros(len(red.sample.beams))
     with pytest.raises(ConfigError, match="superelement"):
         step_response(red, zero, zero + 1.0)
+
+
+def test_load_path_rest_makes_the_shape_a_function_of_the_volts():
+    """The 2x2's wide legs have several stable states where segments are slack (README,
+    "Load-path dependence"): at W0 = S0 = 3 V the default warm settle ends in another state after
+    other drives than straight from 0 V; with ``sim.load_path = "rest"`` every settle starts from
+    the 0 V state, so the answer depends on the volts alone. Bad values are refused."""
+    from control.errors import ConfigError
+    from twin.actuation.network import build_network
+    from twin.backend import SimSpec, open_twin
+
+    s = get_sample("2x2-nonlinear")
+    a = build_network(s).current_matrix
+    target = np.array([3.0, 0, 0, 0, 3.0, 0, 0, 0])
+    rng = np.random.default_rng(0)
+    before = []
+    for _ in range(3):
+        v = rng.uniform(0.0, 4.0, s.n_ports)
+        before.append(v * min(1.0, 27.5 / float(np.abs(a @ v).max())))
+    spread = {}
+    for path in ("warm", "rest"):
+        twin = open_twin(s, sim=SimSpec(load_path=path))
+        twin.settle(target)
+        direct = twin.node_dz_mm()
+        ends = []
+        for v in before:
+            twin.settle(v)
+            twin.settle(target)
+            ends.append(twin.node_dz_mm())
+        spread[path] = max(float(np.abs(e - direct).max()) for e in ends) / float(np.abs(direct).max())
+    assert spread["rest"] < 1e-9
+    assert spread["warm"] > 0.05  # (24% over six drives: README)
+    with pytest.raises(ConfigError, match="load_path"):
+        open_twin(s, sim=SimSpec(load_path="sideways"))

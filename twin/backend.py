@@ -44,7 +44,13 @@ class SimSpec:
     the fine reference, see the README); ``model``: ``corot`` (the default: corotational pieces of
     ``piece_mm`` arc length, geometrically exact, :mod:`twin.statics.corot_solver`) or
     ``superelement`` (two small-rotation superelements per segment: ~4x faster, too stiff at large
-    deflection; the only one with a time response)."""
+    deflection; the only one with a time response). ``load_path``: where each settle starts:
+    ``warm`` (the default) from the last state, so the loads change from the last command to the
+    next, as on the device; ``rest`` from the 0 V state every time, so the shape is a function of
+    the volts alone (the state reached by loading from rest, as an FEA run would). They differ
+    where the sample has several stable states (the corotational serpentines' legs can twist
+    either way: README, "Load-path dependence"); ``rest`` costs a solve from the 0 V state per
+    settle."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3
@@ -55,6 +61,7 @@ class SimSpec:
     chord_post_ratio: float = 1.0
     model: str = "corot"
     piece_mm: float = PIECE_MM
+    load_path: str = "warm"
 
     def chord_law(self) -> ChordLaw:
         try:
@@ -97,6 +104,8 @@ class TwinBackend:
             self._solve = solve_static
         else:
             raise ConfigError(f"sim.model must be 'superelement' or 'corot', got {self.sim.model!r}")
+        if self.sim.load_path not in ("warm", "rest"):
+            raise ConfigError(f"sim.load_path must be 'warm' or 'rest', got {self.sim.load_path!r}")
         zero = np.zeros(len(self.sample.beams))
         self._tangent = TangentCache()
         self._q_ref = self._solve(self.reduced, zero, tol_mm=self.sim.tol_mm, cache=self._tangent).q
@@ -123,11 +132,12 @@ class TwinBackend:
         return v
 
     def settle(self, volts: NDArray[np.float64], from_flat: bool = False) -> SettleStats:
-        """Steady state under ``volts`` (no limit check: use :meth:`apply` for commands)."""
+        """Steady state under ``volts`` (no limit check: use :meth:`apply` for commands), from the
+        last state (``sim.load_path = "warm"``), from the 0 V state (``"rest"``) or from flat."""
         t0 = time.perf_counter()
         current = self.network.current_matrix @ np.asarray(volts, dtype=float)
-        res = self._solve(self.reduced, current, None if from_flat else self._q, tol_mm=self.sim.tol_mm,
-                           cache=self._tangent)
+        start = None if from_flat else self._q_ref if self.sim.load_path == "rest" else self._q
+        res = self._solve(self.reduced, current, start, tol_mm=self.sim.tol_mm, cache=self._tangent)
         self._q, self._volts, self._current = res.q, np.asarray(volts, dtype=float), current
         self.last = SettleStats(res.iterations, time.perf_counter() - t0)
         return self.last

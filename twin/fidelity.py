@@ -82,6 +82,12 @@ def fast_mesh(sample_name: str, volts: list[list[float]], law: ChordLaw | None =
     return [solve(red, a @ np.asarray(v, dtype=float), q0).q[nodes] - q0[nodes] for v in volts]
 
 
+def random_drive(rng: np.random.Generator, current_matrix: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Port volts uniform in 0-4 V, scaled down onto the 27.5 mA limit where they pass it."""
+    v = rng.uniform(0.0, 4.0, current_matrix.shape[1])
+    return np.asarray(v * min(1.0, 27.5 / float(np.abs(current_matrix @ v).max())))
+
+
 def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_test: int = 30,
               seed: int = 0, piece_mm: float | None = None) -> dict[str, float]:
     """Max and RMS error (fractions of L) of the least-squares u = C V on held-out random drives."""
@@ -96,8 +102,7 @@ def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_
     u: list[NDArray[np.float64]] = []
     failed = 0
     while len(x) < n_fit + n_test and failed < n_fit:
-        v = rng.uniform(0.0, 4.0, s.n_ports)
-        v *= min(1.0, 27.5 / float(np.abs(a @ v).max()))
+        v = random_drive(rng, a)
         try:
             u.append(solve(red, a @ v, q0, cache=cache).q[nodes] - q0[nodes])
         except DeviceError:  # only with a softening chord law: its Newton can stall
@@ -112,6 +117,9 @@ def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_
     return {"max_abs_error": float(np.abs(e).max()), "rms_error": float(np.sqrt(np.mean(e**2))),
             "max_abs_u_over_l": float(np.abs(ua).max() / s.sample.length_mm), "unsettled_drives": failed}
 
+
+#: a 2x2 drive that leaves segments slack (one row and one column driven): several stable states
+SLACK_DRIVE_2X2 = (3.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0)
 
 #: the drive scales of :func:`response_curve`: the ports given at 4 s V, the others at 0 V
 CURVE_SCALES = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -151,8 +159,7 @@ def path_spread(sample_name: str, volts: list[float], n_paths: int = 6, seed: in
     target = a @ np.asarray(volts, dtype=float)
     ends = [solve(red, target, q0).q[nodes]]
     for _ in range(n_paths):
-        v = rng.uniform(0.0, 4.0, s.n_ports)
-        v *= min(1.0, 27.5 / float(np.abs(a @ v).max()))
+        v = random_drive(rng, a)
         ends.append(solve(red, target, solve(red, a @ v, q0).q).q[nodes])
     z = np.array(ends) - q0[nodes]
     spread = float((z.max(axis=0) - z.min(axis=0)).max())
@@ -191,8 +198,12 @@ def main(argv: list[str] | None = None) -> int:
                 row[f"corot_{p:g}mm_mm"] = beams[p][row["current_ma"]]
         for row, c in zip(out["mesh"], fast_mesh(mesh["sample"], vs, piece_mm=args.piece_mm), strict=True):
             row[f"corot_{args.piece_mm:g}mm_mm"] = c.tolist()
-        out["corot_path_spread_2x2_3V"] = path_spread(mesh["sample"], vs[1], piece_mm=args.piece_mm)
+        out["corot_path_spread_2x2_taut"] = path_spread(mesh["sample"], vs[1], piece_mm=args.piece_mm)
         out["corot_response_curve_2x2"] = response_curve(mesh["sample"], piece_mm=args.piece_mm)
+        out["corot_path_spread_2x2_slack"] = path_spread(mesh["sample"], list(SLACK_DRIVE_2X2), piece_mm=args.piece_mm)
+        four = random_drive(np.random.default_rng(5), build_network(get_sample("4x4")).current_matrix)
+        out["corot_path_spread_4x4"] = {"volts": four.tolist(),
+                                        **path_spread("4x4", list(four), piece_mm=args.piece_mm)}
     out["linearity"] = {name: linearity(name, law) for name in ("4x4", "2x2-nonlinear")}
     for name in filter(None, args.corot_linearity.split(",")):
         out["linearity"][f"{name} corot"] = linearity(name, n_fit=40, n_test=20, piece_mm=args.piece_mm)
@@ -208,10 +219,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"2x2 {row['volts']}: fine {np.round(row['fine_mm'], 3)}  fast {np.round(row['fast_mm'], 3)}"
               f"  fast without gravity {np.round(row['fast_no_gravity_mm'], 3)}"
               + "".join(f"  {k} {np.round(v, 3)}" for k, v in row.items() if k.startswith("corot")))
-    if "corot_path_spread_2x2_3V" in out:
-        ps = out["corot_path_spread_2x2_3V"]
-        print(f"corot 2x2 at {vs[1]}: node heights reached along 7 load paths spread by {ps['spread_mm']:.4f} mm"
-              f" ({100 * ps['spread_over_max_u']:.1f}% of the largest)")
+    for key, label in (("corot_path_spread_2x2_taut", f"2x2 at {vs[1]}"),
+                       ("corot_path_spread_2x2_slack", f"2x2 at {list(SLACK_DRIVE_2X2)}"),
+                       ("corot_path_spread_4x4", "4x4 at a random drive (default_rng(5))")):
+        if key in out:
+            ps = out[key]
+            print(f"corot {label}: node heights reached along 7 load paths spread by {ps['spread_mm']:.4f} mm"
+                  f" ({100 * ps['spread_over_max_u']:.1f}% of the largest)")
     for row in out.get("corot_response_curve_2x2", []):
         print(f"corot 2x2, W and N ports at {4 * row['scale']:.1f} V ({row['max_current_ma']:.1f} mA): largest node "
               f"{row['max_u_mm']:.3f} mm, {row['u_per_scale_mm']:.2f} mm per unit scale")
