@@ -69,14 +69,20 @@ def test_the_linear_mesh_obeys_superposition_and_flips_with_the_current():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)
 def test_the_mujoco_mesh_approaches_the_linear_mesh_at_a_small_drive():
     """The fine MuJoCo 2x2 (ds 0.1 mm, no gravity) at 1 mV, W0 = S0, against the linear mesh: the
-    pattern and size agree (within 10% of the largest height; 6.7 min). With the
-    columns on edge, at 10 mV, it answered n0_0 = -0.022 mm where the linear mesh has 0.0001 mm
-    (-0.29 of the linear mesh's largest height)."""
+    pattern and size agree (within 5% of the largest height; 17 min). This serpentine creeps slowly
+    at so small a load: n0_1 = 3.97, 6.13, 7.25, 7.78, 8.00e-3 mm after 10k ... 50k steps, and
+    8.04e-3 after 120k (the linear mesh: 8.17e-3, 1.6% more), still moving by more than the 0.2 nm
+    criterion, so the settle is not asked to converge; the creep is extrapolated over windows of
+    2000 steps (over 200-step windows the extrapolation overshot to 9.97e-3). With the columns on
+    edge (until session 6), at 10 mV, the former serpentine answered n0_0 = -0.022 mm where the
+    linear mesh has 0.0001 mm (-0.29 of the linear mesh's largest height)."""
     s = get_sample("2x2-nonlinear")
     i = build_network(s).current_matrix @ (1e-3 * np.asarray(DRIVES_2X2[0]))
     ref = linear_node_dz_mm(s, i)
-    fine = FineModel(s, FieldSpec(), FineSettings(ds_mm=0.1, gravity=False, max_steps=60_000, tol_mm=2e-7))
+    fine = FineModel(s, FieldSpec(), FineSettings(ds_mm=0.1, gravity=False, max_steps=120_000, tol_mm=2e-7,
+                                                  check_steps=2000))
     r = fine.settle(i)
-    assert np.abs(r.node_z_mm - ref).max() < 0.1 * np.abs(ref).max(), (r.node_z_mm, ref)
+    assert np.abs(r.node_z_mm - ref).max() < 0.05 * np.abs(ref).max(), (r.node_z_mm, ref, r.steps)
