@@ -77,7 +77,7 @@ def test_the_mujoco_mesh_approaches_the_linear_mesh_at_a_small_drive():
     8.04e-3 after 120k (the linear mesh: 8.17e-3, 1.6% more), still moving by more than the 0.2 nm
     criterion, so the settle is not asked to converge; the creep is extrapolated over windows of
     2000 steps (over 200-step windows the extrapolation overshot to 9.97e-3). With the columns on
-    edge (until session 6), at 10 mV, the former serpentine answered n0_0 = -0.022 mm where the
+    edge (until commit 7be66d9), at 10 mV, the former serpentine answered n0_0 = -0.022 mm where the
     linear mesh has 0.0001 mm (-0.29 of the linear mesh's largest height)."""
     s = get_sample("2x2-nonlinear")
     i = build_network(s).current_matrix @ (1e-3 * np.asarray(DRIVES_2X2[0]))
