@@ -46,11 +46,11 @@ class SimSpec:
     ``superelement`` (two small-rotation superelements per segment: ~4x faster, too stiff at large
     deflection; the only one with a time response). ``load_path``: where each settle starts:
     ``warm`` (the default) from the last state, so the loads change from the last command to the
-    next, as on the device; ``rest`` from the 0 V state every time, so the shape is a function of
+    next; ``rest`` from the 0 V state every time, so the shape is a function of
     the volts alone (the state reached by loading from rest, as an FEA run would). They differ
-    where the sample has several stable states (the corotational serpentines' legs can twist
-    either way: README, "Load-path dependence"); ``rest`` costs a solve from the 0 V state per
-    settle."""
+    where the corotational model has several stable states (its serpentines' legs can twist
+    either way; the fine MuJoCo reference, dynamic, ends in one of them whatever the path: README,
+    "Load-path dependence"); ``rest`` costs a solve from the 0 V state per settle."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3
