@@ -215,15 +215,13 @@ def test_load_path_rest_makes_the_shape_a_function_of_the_volts():
     from control.errors import ConfigError
     from twin.actuation.network import build_network
     from twin.backend import SimSpec, open_twin
+    from twin.fidelity import random_drive
 
     s = get_sample("2x2-nonlinear")
     a = build_network(s).current_matrix
     target = np.array([3.0, 0, 0, 0, 3.0, 0, 0, 0])
     rng = np.random.default_rng(0)
-    before = []
-    for _ in range(3):
-        v = rng.uniform(0.0, 4.0, s.n_ports)
-        before.append(v * min(1.0, 27.5 / float(np.abs(a @ v).max())))
+    before = [random_drive(rng, a) for _ in range(3)]
     spread = {}
     for path in ("warm", "rest"):
         twin = open_twin(s, sim=SimSpec(load_path=path))
