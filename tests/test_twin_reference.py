@@ -18,6 +18,7 @@ import itertools
 import json
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -139,3 +140,32 @@ def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
 
     data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     assert path_spread(data["sample"], data["cases"][1]["volts"])["spread_over_max_u"] < 0.01
+
+
+
+def _steps(fine: FineModel, current_ma: np.ndarray, n: int) -> np.ndarray:
+    """``n`` time steps of the fine model under follower loads; its node heights (mm) after them."""
+    for _ in range(n):
+        fine._apply_forces(current_ma)
+        mujoco.mj_step(fine.model, fine.data)
+    return fine.node_z_mm()
+
+
+def test_fine_model_snapshot_restores_the_whole_state_and_vertex_damping_slows_it():
+    """``FineModel.snapshot``/``restore`` (the load-path check branches two paths from one
+    state) give back the same motion; ``vertex_damping`` damps the vertices' translations."""
+    s = get_sample("1x8-beams")
+    cur = beam_currents_for(s, "row3", 5.0)
+    speeds = {}
+    for damping in (0.0, 0.5):
+        fine = FineModel(s, FieldSpec(), FineSettings(ds_mm=0.5, gravity=False, vertex_damping=damping),
+                         only_chains=("row3",))
+        z50 = _steps(fine, cur, 50)
+        speeds[damping] = float(np.abs(fine.data.qvel).max())
+        snap = fine.snapshot()
+        first = _steps(fine, cur, 50)
+        assert np.abs(first - z50).max() > 1e-5  # still moving
+        fine.restore(snap)
+        assert np.array_equal(fine.node_z_mm(), z50)
+        assert np.array_equal(_steps(fine, cur, 50), first)
+    assert speeds[0.5] < 0.5 * speeds[0.0]

@@ -16,7 +16,8 @@ reported as not converged, never silently accepted.
 
 ``python -m twin.reference --out tests/data/fine_reference.json`` regenerates the reference data
 that the fast model is tested against (the single beams take ~30 min, the 2x2 mesh
-(``--what mesh``) ~1 h on 2 cores).
+(``--what mesh``) ~1 h on 2 cores). ``--what paths`` is the load-path check (:func:`path_cases`):
+whether the fine 2x2 ends in one state along a slow ramp, a sudden step and a start from rest.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ from twin.models.device import device_xml, nodes_on_rods
 from twin.samples import Sample, get_sample
 from twin.statics.superelement import GRAVITY_MM_MS2
 
+DATA_DIR = Path(__file__).resolve().parent.parent / "tests" / "data"
+
 
 @dataclass(frozen=True)
 class FineSettings:
@@ -56,6 +59,9 @@ class FineSettings:
     gravity: bool = True
     mass_scale: float = 100.0
     follower: bool = True  # False: Lorentz forces from the rest shape (a dead load), for comparison
+    #: viscous damping of every rod vertex's translation (mN ms/mm; 0: none): a heavily damped
+    #: motion is a descent that cannot overshoot into a neighbouring state
+    vertex_damping: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -84,6 +90,8 @@ class FineModel:
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         m = self.model
+        if settings.vertex_damping:
+            m.dof_damping[m.jnt_dofadr[m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE]] = settings.vertex_damping
         #: indices (into ``sample.node_names``) of the nodes this model carries, and their bodies
         carried = nodes_on_rods(sample, rods)
         self.nodes: list[int] = [k for k, _, _ in carried]
@@ -109,6 +117,15 @@ class FineModel:
 
     def node_z_mm(self) -> NDArray[np.float64]:
         return np.array(self.data.xpos[self._node_body, 2])
+
+    def snapshot(self) -> mujoco.MjData:
+        """A copy of the whole simulation state (rod frames and twists included), for :meth:`restore`."""
+        copy = mujoco.MjData(self.model)
+        mujoco.mj_copyData(copy, self.model, self.data)
+        return copy
+
+    def restore(self, snap: mujoco.MjData) -> None:
+        mujoco.mj_copyData(self.data, self.model, snap)
 
     def _apply_forces(self, beam_current_ma: NDArray[np.float64]) -> None:
         self.data.xfrc_applied[:, :3] = self._weight
@@ -220,11 +237,93 @@ def mesh_cases(sample_name: str = "2x2-nonlinear", volts: tuple[tuple[float, ...
             "cases": cases}
 
 
+#: the load-path check's 2x2 drive: W0 = S0 = 3 V drives one row and one column, the other
+#: segments stay slack (where the corotational model has several stable states)
+PATH_TARGET_2X2 = (3.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0)
+
+
+def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ...] = PATH_TARGET_2X2,
+               via_seed: int = 0, via_index: int = 2, ramp_steps: int = 8, ds_mm: float = 0.1,
+               timestep_ms: float = 0.1, mass_scale: float = 100.0, vertex_damping: float = 0.0) -> dict[str, object]:
+    """Does the fine model end in one state whatever the load path? Node heights (mm, absolute)
+    under ``target_volts`` reached along three paths, each settled by the module's criterion:
+
+    - ``via_ramp``: from rest to a random drive (``twin.fidelity.random_drive``, the
+      ``via_index``-th of ``default_rng(via_seed)``), then to the target in ``ramp_steps`` equal
+      steps of the currents, each settled: a quasi-static load path, as the corotational model's
+      warm settles follow;
+    - ``via_step``: from that drive's state to the target in one step (the dynamic overshoot of a
+      sudden change can carry the rods over an energy barrier that a slow change does not);
+    - ``direct``: from rest to the target in one step.
+
+    The corotational model's answers along the same paths are alongside (``corot_*``: node heights
+    from its 0 V state, mm); ``fine_*_dz_mm`` are the fine heights from the 0 V state of the mesh
+    reference data (``tests/data/fine_reference_2x2.json``) where its settings are these."""
+    from twin.actuation.network import build_network
+    from twin.fidelity import random_drive
+    from twin.statics import corot_solver
+
+    sample = get_sample(sample_name)
+    a = build_network(sample).current_matrix
+    rng = np.random.default_rng(via_seed)
+    via = [random_drive(rng, a) for _ in range(via_index + 1)][via_index]
+    i_via, i_target = a @ via, a @ np.asarray(target_volts, dtype=float)
+    ramp = [i_via + (i_target - i_via) * k / ramp_steps for k in range(1, ramp_steps + 1)]
+
+    red = corot_solver.build_corot(sample, FieldSpec())
+    nodes = red.node_dof[:, 2]
+    q0 = corot_solver.solve_static(red, np.zeros(len(sample.beams))).q
+    q_via = corot_solver.solve_static(red, i_via, q0).q
+    q = q_via
+    for i in ramp:
+        q = corot_solver.solve_static(red, i, q).q
+    corot = {"corot_direct": corot_solver.solve_static(red, i_target, q0).q, "corot_via_step":
+             corot_solver.solve_static(red, i_target, q_via).q, "corot_via_ramp": q, "corot_via": q_via}
+    out: dict[str, object] = {"sample": sample_name, "target_volts": list(target_volts), "via_volts": via.tolist(),
+                              "ramp_steps": ramp_steps,
+                              **{k: (v[nodes] - q0[nodes]).tolist() for k, v in corot.items()}}
+
+    settings = FineSettings(ds_mm=ds_mm, timestep_ms=timestep_ms, mass_scale=mass_scale, max_steps=150_000,
+                            vertex_damping=vertex_damping)
+    fine = FineModel(sample, FieldSpec(), settings)
+    out["settings"] = settings.__dict__
+
+    def record(key: str, r: FineResult) -> None:
+        out[key] = {"node_z_mm": r.node_z_mm.tolist(), "steps": r.steps, "converged": r.converged,
+                    "wall_s": round(r.wall_s, 1)}
+        print(f"{sample_name} fine {key}: node heights {np.round(r.node_z_mm, 3)} mm ({r.steps} steps, "
+              f"{r.wall_s:.0f} s, {'converged' if r.converged else 'NOT converged'})", flush=True)
+
+    record("via", fine.settle(i_via, from_rest=True))
+    at_via = fine.snapshot()
+    for k, i in enumerate(ramp, 1):
+        r = fine.settle(i)
+        if k < ramp_steps:
+            print(f"  ramp {k}/{ramp_steps}: {np.round(r.node_z_mm, 3)} ({r.steps} steps)", flush=True)
+    record("via_ramp", r)
+    fine.restore(at_via)
+    record("via_step", fine.settle(i_target))
+    record("direct", fine.settle(i_target, from_rest=True))
+    ends = np.array([out[k]["node_z_mm"] for k in ("via_ramp", "via_step", "direct")])  # type: ignore[index]
+    out["fine_spread_mm"] = float((ends.max(axis=0) - ends.min(axis=0)).max())
+    ref = DATA_DIR / "fine_reference_2x2.json"
+    mesh = json.loads(ref.read_text())["mesh"][0] if ref.exists() else {}
+    statics = ("ds_mm", "timestep_ms", "mass_scale", "gravity", "follower")  # (damping changes the path only)
+    if mesh.get("sample") == sample_name and all(mesh["settings"].get(n) == settings.__dict__[n] for n in statics):
+        for name, z in zip(("via_ramp", "via_step", "direct"), ends, strict=True):
+            out[f"fine_{name}_dz_mm"] = (z - np.asarray(mesh["base_z_mm"])).tolist()
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.reference", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
-    p.add_argument("--what", choices=("beam", "mesh", "all"), default="beam")
+    p.add_argument("--what", choices=("beam", "mesh", "all", "paths"), default="beam",
+                   help="paths: the 2x2 load-path check (path_cases; ~1 h)")
+    p.add_argument("--ramp-steps", type=int, default=8, help="paths: steps of the quasi-static ramp")
+    p.add_argument("--vertex-damping", type=float, default=0.0,
+                   help="paths: viscous damping of the rod vertices (mN ms/mm; 0: none, as the other references)")
     p.add_argument("--dt", type=float, default=0.1, help="time step (ms)")
     p.add_argument("--mass-scale", type=float, default=100.0, help="rod mass factor (1: the true mass)")
     p.add_argument("--dead-load", action="store_true", help="beam cases: Lorentz forces from the rest shape")
@@ -235,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
                                                  mass_scale=args.mass_scale) for ds in args.ds]
     if args.what in ("mesh", "all"):
         data["mesh"] = [mesh_cases(ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale)]
+    if args.what == "paths":
+        data["paths"] = [path_cases(ramp_steps=args.ramp_steps, ds_mm=args.ds[0], timestep_ms=args.dt,
+                                    mass_scale=args.mass_scale, vertex_damping=args.vertex_damping)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(data, indent=1))
     print(f"wrote {args.out}")
