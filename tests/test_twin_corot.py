@@ -22,7 +22,7 @@ from twin.fidelity import beam_currents_for
 from twin.pose import piece_displacements
 from twin.samples import get_sample
 from twin.statics import corot
-from twin.statics.corot_solver import Assembler, build_corot, solve_static
+from twin.statics.corot_solver import Assembler, build_corot, element_loads, solve_static
 
 
 @pytest.fixture(scope="module")
@@ -237,3 +237,28 @@ def test_load_path_rest_makes_the_shape_a_function_of_the_volts():
     assert spread["warm"] > 0.05  # (24% over six drives: README)
     with pytest.raises(ConfigError, match="load_path"):
         open_twin(s, sim=SimSpec(load_path="sideways"))
+
+
+def test_node_compliance_is_the_settled_response_to_a_small_vertical_force():
+    """``twin.fidelity.node_compliance`` against the model itself: Newton's method on the 2x2's
+    equilibrium with a small extra vertical force on node n0_0 moves it by compliance x force."""
+    from twin.actuation.network import build_network
+    from twin.fidelity import SLACK_DRIVE_2X2, node_compliance
+
+    s = get_sample("2x2-nonlinear")
+    volts = list(SLACK_DRIVE_2X2)
+    comp = node_compliance(s.name, volts)["compliance_mm_per_mn"]
+    red = build_corot(s, FieldSpec())
+    a = build_network(s).current_matrix
+    q0 = solve_static(red, np.zeros(len(s.beams))).q
+    current = a @ np.asarray(volts)
+    q = solve_static(red, current, q0).q
+    asm = Assembler(red, element_loads(red, current))
+    k = int(red.node_dof[s.node_names.index("n0_0"), 2])
+    force = 1e-6  # mN (1 nN): well inside the linear response
+    qf = q.copy()
+    for _ in range(6):
+        _, grad, hess = asm.terms(qf)
+        grad[k] -= force
+        qf = qf - spla.spsolve(hess.tocsc(), grad)
+    assert (qf[k] - q[k]) / force == pytest.approx(comp[0], rel=0.01)

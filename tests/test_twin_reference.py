@@ -169,3 +169,38 @@ def test_fine_model_snapshot_restores_the_whole_state_and_vertex_damping_slows_i
         assert np.array_equal(fine.node_z_mm(), z50)
         assert np.array_equal(_steps(fine, cur, 50), first)
     assert speeds[0.5] < 0.5 * speeds[0.0]
+
+
+
+def _paths_data() -> dict:
+    return json.loads((DATA / "fine_paths_2x2.json").read_text())["paths"][0]
+
+
+def test_damped_fine_2x2_ends_in_one_state_along_a_slow_ramp_a_step_and_a_start_from_rest():
+    """The load-path check (``python -m twin.reference --what paths``, data in
+    ``tests/data/fine_paths_2x2.json``) at W0 = S0 = 3 V, where segments are slack: the damped
+    fine MuJoCo rods end within 1% of the largest displacement after a slow ramp from a random
+    drive, a step from it and a step from rest, and every settle met the reference's criterion.
+    The corotational model's answers along the same paths are the ones in the data (the model
+    has not changed since they were made)."""
+    from twin.fidelity import PathSpec, corot_paths
+
+    ref = _paths_data()
+    assert all(ref[k]["converged"] for k in ("via", "via_ramp", "via_step", "direct"))
+    fine = np.array([ref[f"fine_{k}_dz_mm"] for k in ("via_ramp", "via_step", "direct")])
+    assert float(np.ptp(fine, axis=0).max()) < 0.01 * float(np.abs(fine).max())
+    spec = PathSpec(ref["sample"], tuple(ref["target_volts"]), ref["via_seed"], ref["via_index"], ref["ramp_steps"])
+    for k, v in corot_paths(spec).items():
+        np.testing.assert_allclose(v, ref[f"corot_{k}"], atol=1e-6)
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 ends 7.4% from the damped fine rods "
+                                       "from the 0 V state and 19% via the random drive, a state they do not reach "
+                                       "(README, Load-path dependence)")
+def test_corotational_2x2_ends_where_the_damped_fine_rods_do_along_every_load_path():
+    """The issue's 5%, on the paths of the load-path check: the corotational model's warm settles
+    against the damped fine rods at each path's end."""
+    ref = _paths_data()
+    for k in ("direct", "via_step", "via_ramp"):
+        fine, corot = np.array(ref[f"fine_{k}_dz_mm"]), np.array(ref[f"corot_{k}"])
+        assert float(np.abs(corot - fine).max()) <= 0.05 * float(np.abs(fine).max()), k

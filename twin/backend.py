@@ -48,9 +48,10 @@ class SimSpec:
     ``warm`` (the default) from the last state, so the loads change from the last command to the
     next; ``rest`` from the 0 V state every time, so the shape is a function of
     the volts alone (the state reached by loading from rest, as an FEA run would). They differ
-    where the corotational model has several stable states (its serpentines' legs can twist
-    either way; the fine MuJoCo reference, dynamic, ends in one of them whatever the path: README,
-    "Load-path dependence"); ``rest`` costs a solve from the 0 V state per settle."""
+    where the sample has several stable states (its serpentines' legs can twist either way; the
+    fine MuJoCo rods have them too, and which one they reach depends on the load path and on their
+    damping: README, "Load-path dependence"); ``rest`` costs a solve from the 0 V state per settle
+    (~1.4 s median on the 4x4, where the paths from 0 V cross bifurcations)."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3

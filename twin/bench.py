@@ -52,6 +52,27 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
     return statistics.median(flat), statistics.median(warm), iterations
 
 
+def _rest_times(name: str, repeats: int, seed: int = 1) -> float:
+    """Median time (s) of the corotational settle that ``sim.load_path = "rest"`` makes for every
+    command: from the 0 V state to a random drive at the limits (its own random drives, so that
+    the other figures' drives stay the ones they were)."""
+    from twin.fidelity import random_drive
+    from twin.statics import corot_solver
+
+    sample = get_sample(name)
+    red = corot_solver.build_corot(sample, FieldSpec())
+    a = build_network(sample).current_matrix
+    q_rest = corot_solver.solve_static(red, np.zeros(len(sample.beams))).q
+    rng = np.random.default_rng(seed)
+    times = []
+    for _ in range(repeats):
+        i = a @ random_drive(rng, a)
+        t0 = time.perf_counter()
+        corot_solver.solve_static(red, i, q_rest)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def main(json_out: bool = False, repeats: int = 15) -> int:
     """Medians of the default (corotational) model's settle times under the issue's names, and
     the superelement model's under ``..._superelement`` (4x4: ``repeats`` drives, 8x8: a third)."""
@@ -71,6 +92,7 @@ def main(json_out: bool = False, repeats: int = 15) -> int:
         "settle_flat_8x8_s": f8,
         "ratio_8x8_over_4x4": w8 / w4,
         "ratio_8x8_over_4x4_flat": f8 / f4,
+        "settle_rest_4x4_s": _rest_times("4x4", max(3, repeats // 3)),
         "newton_iterations_warm_4x4_min": min(its["warm"]),
         "newton_iterations_warm_4x4_max": max(its["warm"]),
         "newton_iterations_flat_4x4_min": min(its["flat"]),

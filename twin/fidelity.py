@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -166,6 +167,70 @@ def path_spread(sample_name: str, volts: list[float], n_paths: int = 6, seed: in
     return {"spread_mm": spread, "spread_over_max_u": spread / float(np.abs(z).max())}
 
 
+@dataclass(frozen=True)
+class PathSpec:
+    """The load paths of the fine reference's path check (``twin.reference.path_cases``): to
+    ``target_volts`` from the 0 V state (``direct``), and from the state under a random drive
+    (the ``via_index``-th :func:`random_drive` of ``default_rng(via_seed)``) in one step
+    (``via_step``) or in ``ramp_steps`` equal steps of the currents (``via_ramp``)."""
+
+    sample: str = "2x2-nonlinear"
+    target_volts: tuple[float, ...] = SLACK_DRIVE_2X2
+    via_seed: int = 0
+    via_index: int = 2
+    ramp_steps: int = 8
+
+    def currents(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                                list[NDArray[np.float64]]]:
+        """The via drive's volts, its beam currents (mA), the target's, and the ramp's."""
+        a = build_network(get_sample(self.sample)).current_matrix
+        rng = np.random.default_rng(self.via_seed)
+        via = [random_drive(rng, a) for _ in range(self.via_index + 1)][self.via_index]
+        i_via, i_target = a @ via, a @ np.asarray(self.target_volts, dtype=float)
+        n = self.ramp_steps
+        return via, i_via, i_target, [i_via + (i_target - i_via) * k / n for k in range(1, n + 1)]
+
+
+def corot_paths(spec: PathSpec, piece_mm: float = corot_solver.PIECE_MM) -> dict[str, NDArray[np.float64]]:
+    """The corotational model's node heights (mm, from its 0 V state) at the ends of the paths of
+    ``spec`` (warm settles: each solve starts from the last), and under the via drive (``via``)."""
+    s = get_sample(spec.sample)
+    red, solve = _model(s, True, None, piece_mm)
+    _, i_via, i_target, ramp = spec.currents()
+    nodes = red.node_dof[:, 2]
+    q0 = solve(red, np.zeros(len(s.beams))).q
+    q_via = solve(red, i_via, q0).q
+    q = q_via
+    for i in ramp:
+        q = solve(red, i, q).q
+    ends = {"direct": solve(red, i_target, q0).q, "via_step": solve(red, i_target, q_via).q, "via_ramp": q,
+            "via": q_via}
+    return {k: np.asarray(v[nodes] - q0[nodes]) for k, v in ends.items()}
+
+
+def node_compliance(sample_name: str, volts: list[float], via_volts: list[float] | None = None) -> dict[str, Any]:
+    """How firmly the corotational model's equilibrium holds its nodes: under ``volts`` (settled
+    from the 0 V state, or via ``via_volts``), each node's height change per unit vertical force
+    on it (``compliance_mm_per_mn``, the diagonal of the tangent's inverse) and the force that
+    moves it by 1% of the largest node displacement (``force_for_1pct_nn``, nN): what an
+    equilibrium "within 1%" asks of every load the model leaves out or approximates."""
+    s = get_sample(sample_name)
+    red, solve = _model(s, True, None, corot_solver.PIECE_MM)
+    a = build_network(s).current_matrix
+    current = a @ np.asarray(volts, dtype=float)
+    nodes = red.node_dof[:, 2]
+    q0 = solve(red, np.zeros(len(s.beams))).q
+    start = q0 if via_volts is None else solve(red, a @ np.asarray(via_volts, dtype=float), q0).q
+    q = solve(red, current, start).q
+    asm = corot_solver.Assembler(red, corot_solver.element_loads(red, current))
+    lu = asm.factor(asm.terms(q)[2])
+    if lu is None or not lu.positive_definite():
+        raise DeviceError("node_compliance: the settled state's tangent is not positive definite")
+    comp = np.array([lu.solve(np.eye(1, red.n_dof, int(k)).ravel())[k] for k in nodes])
+    u = float(np.abs(q[nodes] - q0[nodes]).max())
+    return {"max_u_mm": u, "compliance_mm_per_mn": comp.tolist(), "force_for_1pct_nn": (0.01 * u / comp * 1e6).tolist()}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.fidelity", description=__doc__.split("\n")[0])
     p.add_argument("--chord-eps", type=float, default=float("inf"))
@@ -201,6 +266,15 @@ def main(argv: list[str] | None = None) -> int:
         out["corot_path_spread_2x2_taut"] = path_spread(mesh["sample"], vs[1], piece_mm=args.piece_mm)
         out["corot_response_curve_2x2"] = response_curve(mesh["sample"], piece_mm=args.piece_mm)
         out["corot_path_spread_2x2_slack"] = path_spread(mesh["sample"], list(SLACK_DRIVE_2X2), piece_mm=args.piece_mm)
+        paths_file = DATA / "fine_paths_2x2.json"
+        if paths_file.exists():
+            ref = json.loads(paths_file.read_text())["paths"][0]
+            spec = PathSpec(ref["sample"], tuple(ref["target_volts"]), ref["via_seed"], ref["via_index"],
+                            ref["ramp_steps"])
+            out["load_paths_2x2"] = {k: {"fine_mm": ref[f"fine_{k}_dz_mm"], "corot_mm": v.tolist()}
+                                     for k, v in corot_paths(spec, args.piece_mm).items() if f"fine_{k}_dz_mm" in ref}
+        out["corot_compliance_2x2_taut"] = node_compliance(mesh["sample"], vs[1])
+        out["corot_compliance_2x2_slack"] = node_compliance(mesh["sample"], list(SLACK_DRIVE_2X2))
         four = random_drive(np.random.default_rng(5), build_network(get_sample("4x4")).current_matrix)
         out["corot_path_spread_4x4"] = {"volts": four.tolist(),
                                         **path_spread("4x4", list(four), piece_mm=args.piece_mm)}
@@ -226,6 +300,16 @@ def main(argv: list[str] | None = None) -> int:
             ps = out[key]
             print(f"corot {label}: node heights reached along 7 load paths spread by {ps['spread_mm']:.4f} mm"
                   f" ({100 * ps['spread_over_max_u']:.1f}% of the largest)")
+    for k, row in out.get("load_paths_2x2", {}).items():
+        print(f"2x2 load path {k.replace('_', ' ')} (twin.reference --what paths): fine {np.round(row['fine_mm'], 3)}  "
+              f"corot {np.round(row['corot_mm'], 3)}")
+    for key, label in (("corot_compliance_2x2_taut", f"2x2 at {vs[1]}"),
+                       ("corot_compliance_2x2_slack", f"2x2 at {list(SLACK_DRIVE_2X2)}")):
+        if key in out:
+            c = out[key]
+            print(f"corot {label}: node compliance {np.round(c['compliance_mm_per_mn'], 1)} mm/mN; a vertical force "
+                  f"of {np.round(c['force_for_1pct_nn'], 0)} nN moves the node by 1% of the largest displacement "
+                  f"({c['max_u_mm']:.2f} mm)")
     for row in out.get("corot_response_curve_2x2", []):
         print(f"corot 2x2, W and N ports at {4 * row['scale']:.1f} V ({row['max_current_ma']:.1f} mA): largest node "
               f"{row['max_u_mm']:.3f} mm, {row['u_per_scale_mm']:.2f} mm per unit scale")

@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from twin.actuation.field import FieldSpec, field_at
 from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
-from twin.fidelity import beam_currents_for
+from twin.fidelity import SLACK_DRIVE_2X2, beam_currents_for
 from twin.models.device import device_xml, nodes_on_rods
 from twin.samples import Sample, get_sample
 from twin.statics.superelement import GRAVITY_MM_MS2
@@ -237,14 +237,15 @@ def mesh_cases(sample_name: str = "2x2-nonlinear", volts: tuple[tuple[float, ...
             "cases": cases}
 
 
-#: the load-path check's 2x2 drive: W0 = S0 = 3 V drives one row and one column, the other
-#: segments stay slack (where the corotational model has several stable states)
-PATH_TARGET_2X2 = (3.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0)
+#: the load-path check's vertex damping (mN ms/mm): at ds 0.1 mm it settles ~3x faster than the
+#: undamped rods and leaves no overshoot to carry them over a barrier on the slow ramp
+PATH_VERTEX_DAMPING = 0.004
 
 
-def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ...] = PATH_TARGET_2X2,
+def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ...] = SLACK_DRIVE_2X2,
                via_seed: int = 0, via_index: int = 2, ramp_steps: int = 8, ds_mm: float = 0.1,
-               timestep_ms: float = 0.1, mass_scale: float = 100.0, vertex_damping: float = 0.0) -> dict[str, object]:
+               timestep_ms: float = 0.1, mass_scale: float = 100.0,
+               vertex_damping: float = PATH_VERTEX_DAMPING) -> dict[str, object]:
     """Does the fine model end in one state whatever the load path? Node heights (mm, absolute)
     under ``target_volts`` reached along three paths, each settled by the module's criterion:
 
@@ -259,29 +260,14 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
     The corotational model's answers along the same paths are alongside (``corot_*``: node heights
     from its 0 V state, mm); ``fine_*_dz_mm`` are the fine heights from the 0 V state of the mesh
     reference data (``tests/data/fine_reference_2x2.json``) where its settings are these."""
-    from twin.actuation.network import build_network
-    from twin.fidelity import random_drive
-    from twin.statics import corot_solver
+    from twin.fidelity import PathSpec, corot_paths
 
     sample = get_sample(sample_name)
-    a = build_network(sample).current_matrix
-    rng = np.random.default_rng(via_seed)
-    via = [random_drive(rng, a) for _ in range(via_index + 1)][via_index]
-    i_via, i_target = a @ via, a @ np.asarray(target_volts, dtype=float)
-    ramp = [i_via + (i_target - i_via) * k / ramp_steps for k in range(1, ramp_steps + 1)]
-
-    red = corot_solver.build_corot(sample, FieldSpec())
-    nodes = red.node_dof[:, 2]
-    q0 = corot_solver.solve_static(red, np.zeros(len(sample.beams))).q
-    q_via = corot_solver.solve_static(red, i_via, q0).q
-    q = q_via
-    for i in ramp:
-        q = corot_solver.solve_static(red, i, q).q
-    corot = {"corot_direct": corot_solver.solve_static(red, i_target, q0).q, "corot_via_step":
-             corot_solver.solve_static(red, i_target, q_via).q, "corot_via_ramp": q, "corot_via": q_via}
+    spec = PathSpec(sample_name, target_volts, via_seed, via_index, ramp_steps)
+    via, i_via, i_target, ramp = spec.currents()
     out: dict[str, object] = {"sample": sample_name, "target_volts": list(target_volts), "via_volts": via.tolist(),
-                              "ramp_steps": ramp_steps,
-                              **{k: (v[nodes] - q0[nodes]).tolist() for k, v in corot.items()}}
+                              "via_seed": via_seed, "via_index": via_index, "ramp_steps": ramp_steps,
+                              **{f"corot_{k}": v.tolist() for k, v in corot_paths(spec).items()}}
 
     settings = FineSettings(ds_mm=ds_mm, timestep_ms=timestep_ms, mass_scale=mass_scale, max_steps=150_000,
                             vertex_damping=vertex_damping)
@@ -322,8 +308,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--what", choices=("beam", "mesh", "all", "paths"), default="beam",
                    help="paths: the 2x2 load-path check (path_cases; ~1 h)")
     p.add_argument("--ramp-steps", type=int, default=8, help="paths: steps of the quasi-static ramp")
-    p.add_argument("--vertex-damping", type=float, default=0.0,
-                   help="paths: viscous damping of the rod vertices (mN ms/mm; 0: none, as the other references)")
+    p.add_argument("--vertex-damping", type=float, default=PATH_VERTEX_DAMPING,
+                   help="paths: viscous damping of the rod vertices (mN ms/mm; the other references have none)")
     p.add_argument("--dt", type=float, default=0.1, help="time step (ms)")
     p.add_argument("--mass-scale", type=float, default=100.0, help="rod mass factor (1: the true mass)")
     p.add_argument("--dead-load", action="store_true", help="beam cases: Lorentz forces from the rest shape")

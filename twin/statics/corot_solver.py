@@ -9,8 +9,8 @@ so the equilibrium is a stable stationary point of one total energy, followed al
 by Newton's method with a mixed-integration-point tangent (``solve_static``): it does not depend on
 a time step. On one beam a flat start and a warm start agree within 1e-6; on the 2x2 mesh
 different load paths can settle about 1% apart where every segment is taut, and up to ~25% apart
-where segments are slack (neighbouring stable states of the wide legs' out-of-plane twist, which
-the dynamic fine reference does not keep: README).
+where segments are slack (neighbouring stable states of the wide legs' out-of-plane twist; the
+fine MuJoCo rods have several states there too, README "Load-path dependence").
 
 Node crossings: rows and columns are continuous through a node; at the crossing they share the
 position (``pin``, as the MuJoCo reference ties them with connect constraints) or position and
