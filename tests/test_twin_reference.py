@@ -3,8 +3,10 @@ MuJoCo reference (``twin/reference.py``).
 
 The reference results are data (``tests/data/fine_reference*.json``), made by
 ``python -m twin.reference --out tests/data/fine_reference.json`` (single beams) and
-``python -m twin.reference --what mesh --ds 0.1 --out tests/data/fine_reference_2x2.json``; the
-slow tests re-run parts of that script and check the data and the reference's own consistency.
+``python -m twin.reference --what mesh --ds 0.1 --out tests/data/fine_reference_2x2.json`` and
+``python -m twin.reference --what paths --ds 0.1 --out tests/data/fine_paths_2x2.json`` (the
+load-path check); the slow tests re-run parts of that script and check the data and the
+reference's own consistency.
 
 What holds, and what does not (README, "Where they disagree"): in the small-signal range the
 superelement model matches the finest reference within a few %; at large deflection (≥ 5 mA on
