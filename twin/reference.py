@@ -91,7 +91,7 @@ class FineModel:
         self.data = mujoco.MjData(self.model)
         m = self.model
         if settings.vertex_damping:
-            m.dof_damping[m.jnt_dofadr[m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE]] = settings.vertex_damping
+            self.set_vertex_damping(settings.vertex_damping)
         #: indices (into ``sample.node_names``) of the nodes this model carries, and their bodies
         carried = nodes_on_rods(sample, rods)
         self.nodes: list[int] = [k for k, _, _ in carried]
@@ -117,6 +117,11 @@ class FineModel:
 
     def node_z_mm(self) -> NDArray[np.float64]:
         return np.array(self.data.xpos[self._node_body, 2])
+
+    def set_vertex_damping(self, damping: float) -> None:
+        """Viscous damping of every rod vertex's translation from now on (mN ms/mm)."""
+        m = self.model
+        m.dof_damping[m.jnt_dofadr[m.jnt_type == mujoco.mjtJoint.mjJNT_SLIDE]] = damping
 
     def snapshot(self) -> mujoco.MjData:
         """A copy of the whole simulation state (rod frames and twists included), for :meth:`restore`."""
@@ -275,10 +280,7 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
     out["settings"] = settings.__dict__
 
     def record(key: str, r: FineResult) -> None:
-        out[key] = {"node_z_mm": r.node_z_mm.tolist(), "steps": r.steps, "converged": r.converged,
-                    "wall_s": round(r.wall_s, 1)}
-        print(f"{sample_name} fine {key}: node heights {np.round(r.node_z_mm, 3)} mm ({r.steps} steps, "
-              f"{r.wall_s:.0f} s, {'converged' if r.converged else 'NOT converged'})", flush=True)
+        out[key] = _record(sample_name, key, r)
 
     record("via", fine.settle(i_via, from_rest=True))
     at_via = fine.snapshot()
@@ -301,12 +303,44 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
     return out
 
 
+def zero_step_case(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ...] = SLACK_DRIVE_2X2,
+                   ds_mm: float = 0.1, timestep_ms: float = 0.1, mass_scale: float = 100.0,
+                   vertex_damping: float = PATH_VERTEX_DAMPING) -> dict[str, object]:
+    """The reference's own path (undamped, as ``mesh_cases``): the 0 V state, then ``target_volts``
+    in one step; then the same rods with ``vertex_damping`` switched on, settled again: an
+    equilibrium stays where it is, an unfinished settle moves on. Absolute node heights (mm)."""
+    sample = get_sample(sample_name)
+    net_current = _currents(sample, target_volts)
+    settings = FineSettings(ds_mm=ds_mm, timestep_ms=timestep_ms, mass_scale=mass_scale, max_steps=150_000)
+    fine = FineModel(sample, FieldSpec(), settings)
+    out: dict[str, object] = {"sample": sample_name, "target_volts": list(target_volts), "settings": settings.__dict__,
+                              "then_vertex_damping": vertex_damping}
+    for key, r in (("zero_volts", fine.settle(np.zeros(len(sample.beams)))), ("step", fine.settle(net_current))):
+        out[key] = _record(sample_name, key, r)
+    fine.set_vertex_damping(vertex_damping)
+    out["then_damped"] = _record(sample_name, "then_damped", fine.settle(net_current))
+    return out
+
+
+def _currents(sample: Sample, volts: tuple[float, ...]) -> NDArray[np.float64]:
+    from twin.actuation.network import build_network
+
+    return np.asarray(build_network(sample).current_matrix @ np.asarray(volts, dtype=float))
+
+
+def _record(sample_name: str, key: str, r: FineResult) -> dict[str, object]:
+    print(f"{sample_name} fine {key}: node heights {np.round(r.node_z_mm, 3)} mm ({r.steps} steps, "
+          f"{r.wall_s:.0f} s, {'converged' if r.converged else 'NOT converged'})", flush=True)
+    return {"node_z_mm": r.node_z_mm.tolist(), "steps": r.steps, "converged": r.converged, "wall_s": round(r.wall_s, 1)}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.reference", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
-    p.add_argument("--what", choices=("beam", "mesh", "all", "paths"), default="beam",
-                   help="paths: the 2x2 load-path check (path_cases; ~1 h)")
+    p.add_argument("--what", choices=("beam", "mesh", "all", "paths", "zero-step"), default="beam",
+                   help="paths: the 2x2 load-path check (path_cases, then zero_step_case; ~1.5 h); "
+                        "zero-step: only its second part (~25 min)")
     p.add_argument("--ramp-steps", type=int, default=8, help="paths: steps of the quasi-static ramp")
     p.add_argument("--vertex-damping", type=float, default=PATH_VERTEX_DAMPING,
                    help="paths: viscous damping of the rod vertices (mN ms/mm; the other references have none)")
@@ -323,6 +357,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "paths":
         data["paths"] = [path_cases(ramp_steps=args.ramp_steps, ds_mm=args.ds[0], timestep_ms=args.dt,
                                     mass_scale=args.mass_scale, vertex_damping=args.vertex_damping)]
+    if args.what in ("paths", "zero-step"):
+        data["zero_step"] = [zero_step_case(ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale,
+                                            vertex_damping=args.vertex_damping)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(data, indent=1))
     print(f"wrote {args.out}")
