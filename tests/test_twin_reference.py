@@ -206,3 +206,34 @@ def test_corotational_2x2_ends_where_the_damped_fine_rods_do_along_every_load_pa
     for k in ("direct", "via_step", "via_ramp"):
         fine, corot = np.array(ref[f"fine_{k}_dz_mm"]), np.array(ref[f"corot_{k}"])
         assert float(np.abs(corot - fine).max()) <= 0.05 * float(np.abs(fine).max()), k
+
+
+def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
+    """``python -m twin.reference --what zero-step`` (data in ``tests/data/fine_paths_2x2.json``):
+    the reference's own undamped step from the 0 V state to W0 = S0 = 3 V ends in a state that
+    stays put when the rods are then damped and settled on (an equilibrium, not an unfinished
+    settle), and that is more than 5% of the largest displacement from the state the damped
+    paths all reach: the physics has several stable states on this drive."""
+    data = json.loads((DATA / "fine_paths_2x2.json").read_text())
+    zero, paths = data["zero_step"][0], data["paths"][0]
+    assert zero["target_volts"] == paths["target_volts"]
+    assert all(zero[k]["converged"] for k in ("zero_volts", "step", "then_damped"))
+    step, damped = np.array(zero["step"]["node_z_mm"]), np.array(zero["then_damped"]["node_z_mm"])
+    base = np.array(zero["zero_volts"]["node_z_mm"])
+    scale = float(np.abs(np.array(paths["fine_direct_dz_mm"])).max())
+    assert float(np.abs(damped - step).max()) < 0.002 * scale
+    other = np.array(paths["direct"]["node_z_mm"])
+    assert float(np.abs(damped - other).max()) > 0.05 * scale
+    np.testing.assert_allclose(base, -0.367, atol=0.005)  # the mesh reference's 0 V state
+
+
+def test_reference_cli_refuses_a_malformed_target_before_running_anything(capsys):
+    from twin.reference import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--what", "paths", "--target", "2,2,x", "--out", "/nonexistent/never.json"])
+    assert exc.value.code == 2
+    assert "expected comma-separated port volts, got '2,2,x'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--what", "paths", "--target", "2,2,2", "--out", "/nonexistent/never.json"])
+    assert "--target: expected 8 port volts (the 2x2-nonlinear's ports), got 3" in capsys.readouterr().err

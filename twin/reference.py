@@ -16,8 +16,10 @@ reported as not converged, never silently accepted.
 
 ``python -m twin.reference --out tests/data/fine_reference.json`` regenerates the reference data
 that the fast model is tested against (the single beams take ~30 min, the 2x2 mesh
-(``--what mesh``) ~1 h on 2 cores). ``--what paths`` is the load-path check (:func:`path_cases`):
-whether the fine 2x2 ends in one state along a slow ramp, a sudden step and a start from rest.
+(``--what mesh``) ~1 h on 2 cores). ``--what paths`` is the load-path check: whether the fine 2x2
+ends in one state along a slow ramp, a sudden step and a start from rest (:func:`path_cases`),
+and whether the state the reference's own undamped step reaches is an equilibrium
+(:func:`zero_step_case`, alone with ``--what zero-step``).
 """
 
 from __future__ import annotations
@@ -59,8 +61,8 @@ class FineSettings:
     gravity: bool = True
     mass_scale: float = 100.0
     follower: bool = True  # False: Lorentz forces from the rest shape (a dead load), for comparison
-    #: viscous damping of every rod vertex's translation (mN ms/mm; 0: none): a heavily damped
-    #: motion is a descent that cannot overshoot into a neighbouring state
+    #: viscous damping of every rod vertex's translation (mN ms/mm; 0: none, as the stored
+    #: references): a damped motion does not overshoot into a neighbouring state
     vertex_damping: float = 0.0
 
 
@@ -289,8 +291,11 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
         if k < ramp_steps:
             print(f"  ramp {k}/{ramp_steps}: {np.round(r.node_z_mm, 3)} ({r.steps} steps)", flush=True)
     record("via_ramp", r)
-    fine.restore(at_via)
-    record("via_step", fine.settle(i_target))
+    if ramp_steps == 1:  # a ramp of one step is the step (the settle is deterministic)
+        out["via_step"] = out["via_ramp"]
+    else:
+        fine.restore(at_via)
+        record("via_step", fine.settle(i_target))
     record("direct", fine.settle(i_target, from_rest=True))
     ends = np.array([out[k]["node_z_mm"] for k in ("via_ramp", "via_step", "direct")])  # type: ignore[index]
     out["fine_spread_mm"] = float((ends.max(axis=0) - ends.min(axis=0)).max())
@@ -334,6 +339,13 @@ def _record(sample_name: str, key: str, r: FineResult) -> dict[str, object]:
     return {"node_z_mm": r.node_z_mm.tolist(), "steps": r.steps, "converged": r.converged, "wall_s": round(r.wall_s, 1)}
 
 
+def _volts(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated port volts, got {text!r}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m twin.reference", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
@@ -341,13 +353,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--what", choices=("beam", "mesh", "all", "paths", "zero-step"), default="beam",
                    help="paths: the 2x2 load-path check (path_cases, then zero_step_case; ~1.5 h); "
                         "zero-step: only its second part (~25 min)")
-    p.add_argument("--ramp-steps", type=int, default=8, help="paths: steps of the quasi-static ramp")
+    p.add_argument("--target", type=_volts, default=SLACK_DRIVE_2X2,
+                   help="paths: the drive (comma-separated port volts) the paths end at; another than the default "
+                        "skips the zero-step part")
+    p.add_argument("--via-index", type=int, default=2,
+                   help="paths: which random drive of default_rng(0) the via paths start from")
+    p.add_argument("--ramp-steps", type=int, default=8, help="paths: steps of the quasi-static ramp (1: the step only)")
     p.add_argument("--vertex-damping", type=float, default=PATH_VERTEX_DAMPING,
                    help="paths: viscous damping of the rod vertices (mN ms/mm; the other references have none)")
     p.add_argument("--dt", type=float, default=0.1, help="time step (ms)")
     p.add_argument("--mass-scale", type=float, default=100.0, help="rod mass factor (1: the true mass)")
     p.add_argument("--dead-load", action="store_true", help="beam cases: Lorentz forces from the rest shape")
     args = p.parse_args(argv)
+    if len(args.target) != (n := get_sample("2x2-nonlinear").n_ports):
+        p.error(f"--target: expected {n} port volts (the 2x2-nonlinear's ports), got {len(args.target)}")
     data: dict[str, object] = {}
     if args.what in ("beam", "all"):
         data["single_beam"] = [single_beam_cases(ds, follower=not args.dead_load, timestep_ms=args.dt,
@@ -355,9 +374,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.what in ("mesh", "all"):
         data["mesh"] = [mesh_cases(ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale)]
     if args.what == "paths":
-        data["paths"] = [path_cases(ramp_steps=args.ramp_steps, ds_mm=args.ds[0], timestep_ms=args.dt,
-                                    mass_scale=args.mass_scale, vertex_damping=args.vertex_damping)]
-    if args.what in ("paths", "zero-step"):
+        data["paths"] = [path_cases(target_volts=args.target, via_index=args.via_index, ramp_steps=args.ramp_steps,
+                                    ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale,
+                                    vertex_damping=args.vertex_damping)]
+    if args.what == "zero-step" or (args.what == "paths" and args.target == SLACK_DRIVE_2X2):
         data["zero_step"] = [zero_step_case(ds_mm=args.ds[0], timestep_ms=args.dt, mass_scale=args.mass_scale,
                                             vertex_damping=args.vertex_damping)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
