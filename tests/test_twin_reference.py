@@ -5,8 +5,9 @@ The reference results are data (``tests/data/fine_reference*.json``), made by
 ``python -m twin.reference --out tests/data/fine_reference.json`` (single beams) and
 ``python -m twin.reference --what mesh --ds 0.1 --out tests/data/fine_reference_2x2.json`` and
 ``python -m twin.reference --what paths --ds 0.1 --out tests/data/fine_paths_2x2.json`` (the
-load-path check); the slow tests re-run parts of that script and check the data and the
-reference's own consistency.
+load-path check; its taut-drive entries with ``--target 2,2,0,0,0,0,2,2 --via-index 5`` and ``2``
+``--ramp-steps 1``, merged into the same file's ``paths`` list); the slow tests re-run parts of
+that script and check the data and the reference's own consistency.
 
 What holds, and what does not (README, "Where they disagree"): in the small-signal range the
 superelement model matches the finest reference within a few %; at large deflection (≥ 5 mA on
@@ -136,7 +137,7 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_me
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.2% apart along different load "
-                                       "paths at 2 V (README)")
+                                       "paths at 2 V (README); the damped fine rods end 1.7% apart there (below)")
 def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
     from twin.fidelity import path_spread
 
@@ -174,38 +175,70 @@ def test_fine_model_snapshot_restores_the_whole_state_and_vertex_damping_slows_i
 
 
 
-def _paths_data() -> dict:
-    return json.loads((DATA / "fine_paths_2x2.json").read_text())["paths"][0]
+def _paths_data() -> list[dict]:
+    """The stored path checks: W0 = S0 = 3 V via random drive 2 (slack segments), then the taut
+    W0 = W1 = N0 = N1 = 2 V via random drives 5 and 2 (one step, ``--ramp-steps 1``)."""
+    return json.loads((DATA / "fine_paths_2x2.json").read_text())["paths"]
+
+
+def _ends(ref: dict, model: str) -> dict[str, np.ndarray]:
+    keys = ("via_ramp", "via_step", "direct")
+    return {k: np.array(ref[f"fine_{k}_dz_mm"] if model == "fine" else ref[f"corot_{k}"]) for k in keys}
 
 
 def test_damped_fine_2x2_ends_in_one_state_along_a_slow_ramp_a_step_and_a_start_from_rest():
     """The load-path check (``python -m twin.reference --what paths``, data in
     ``tests/data/fine_paths_2x2.json``) at W0 = S0 = 3 V, where segments are slack: the damped
     fine MuJoCo rods end within 1% of the largest displacement after a slow ramp from a random
-    drive, a step from it and a step from rest, and every settle met the reference's criterion.
-    The corotational model's answers along the same paths are the ones in the data (the model
-    has not changed since they were made)."""
+    drive, a step from it and a step from rest, and every settle met the reference's criterion."""
+    ref = _paths_data()[0]
+    assert ref["target_volts"] == [3.0, 0, 0, 0, 3.0, 0, 0, 0] and ref["ramp_steps"] == 8
+    fine = np.array(list(_ends(ref, "fine").values()))
+    assert float(np.ptp(fine, axis=0).max()) < 0.01 * float(np.abs(fine).max())
+
+
+def test_damped_fine_2x2_at_the_taut_drive_ends_more_than_1_percent_apart_along_two_load_paths():
+    """The same check where every segment is taut (the drive of the corotational model's 1.2%
+    path-spread xfail): from rest, and in one step from random drives 5 and 2, the damped fine
+    rods end 0.5% and 1.7% of the largest displacement from the state from rest, and settled on
+    once more each end stays put: the physics is not "one equilibrium within 1%" here either."""
+    taut = _paths_data()[1:]
+    assert [r["via_index"] for r in taut] == [5, 2]
+    off = []
+    for ref in taut:
+        assert ref["target_volts"] == [2.0, 2.0, 0, 0, 0, 0, 2.0, 2.0] and ref["via_step_settled_on"]["converged"]
+        fine = _ends(ref, "fine")
+        scale = float(np.abs(fine["direct"]).max())
+        off.append(float(np.abs(fine["via_step"] - fine["direct"]).max()) / scale)
+        moved = np.array(ref["via_step_settled_on"]["node_z_mm"]) - np.array(ref["via_step"]["node_z_mm"])
+        assert float(np.abs(moved).max()) < 0.001 * scale  # an equilibrium, not an unfinished settle
+    assert off[0] < 0.01 < off[1]
+
+
+def test_stored_corotational_path_answers_are_the_code_s():
+    """Every settle of every stored path check met the reference's criterion, and the
+    corotational model's answers along the same paths are the ones in the data (the model has not
+    changed since they were made)."""
     from twin.fidelity import PathSpec, corot_paths
 
-    ref = _paths_data()
-    assert all(ref[k]["converged"] for k in ("via", "via_ramp", "via_step", "direct"))
-    fine = np.array([ref[f"fine_{k}_dz_mm"] for k in ("via_ramp", "via_step", "direct")])
-    assert float(np.ptp(fine, axis=0).max()) < 0.01 * float(np.abs(fine).max())
-    spec = PathSpec(ref["sample"], tuple(ref["target_volts"]), ref["via_seed"], ref["via_index"], ref["ramp_steps"])
-    for k, v in corot_paths(spec).items():
-        np.testing.assert_allclose(v, ref[f"corot_{k}"], atol=1e-6)
+    for ref in _paths_data():
+        assert all(ref[k]["converged"] for k in ("via", "via_ramp", "via_step", "direct"))
+        spec = PathSpec(ref["sample"], tuple(ref["target_volts"]), ref["via_seed"], ref["via_index"],
+                        ref["ramp_steps"])
+        for k, v in corot_paths(spec).items():
+            np.testing.assert_allclose(v, ref[f"corot_{k}"], atol=1e-6)
 
 
 @pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 ends 7.4% from the damped fine rods "
-                                       "from the 0 V state and 19% via the random drive, a state they do not reach "
-                                       "(README, Load-path dependence)")
+                                       "from the 0 V state and 19% via the random drive at W0 = S0 = 3 V, and 5.3% "
+                                       "via random drive 2 at the taut 2 V drive (README, Load-path dependence)")
 def test_corotational_2x2_ends_where_the_damped_fine_rods_do_along_every_load_path():
-    """The issue's 5%, on the paths of the load-path check: the corotational model's warm settles
+    """The issue's 5%, on the paths of the load-path checks: the corotational model's warm settles
     against the damped fine rods at each path's end."""
-    ref = _paths_data()
-    for k in ("direct", "via_step", "via_ramp"):
-        fine, corot = np.array(ref[f"fine_{k}_dz_mm"]), np.array(ref[f"corot_{k}"])
-        assert float(np.abs(corot - fine).max()) <= 0.05 * float(np.abs(fine).max()), k
+    for ref in _paths_data():
+        fine, corot = _ends(ref, "fine"), _ends(ref, "corot")
+        for k in fine:
+            assert float(np.abs(corot[k] - fine[k]).max()) <= 0.05 * float(np.abs(fine[k]).max()), k
 
 
 def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
@@ -215,7 +248,7 @@ def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
     settle), and that is more than 5% of the largest displacement from the state the damped
     paths all reach: the physics has several stable states on this drive."""
     data = json.loads((DATA / "fine_paths_2x2.json").read_text())
-    zero, paths = data["zero_step"][0], data["paths"][0]
+    zero, paths = data["zero_step"][0], _paths_data()[0]
     assert zero["target_volts"] == paths["target_volts"]
     assert all(zero[k]["converged"] for k in ("zero_volts", "step", "then_damped"))
     step, damped = np.array(zero["step"]["node_z_mm"]), np.array(zero["then_damped"]["node_z_mm"])

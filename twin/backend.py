@@ -51,7 +51,7 @@ class SimSpec:
     where the sample has several stable states (its serpentines' legs can twist either way; the
     fine MuJoCo rods have them too, and which one they reach depends on the load path and on their
     damping: README, "Load-path dependence"); ``rest`` costs a solve from the 0 V state per settle
-    (~1.4 s median on the 4x4, where the paths from 0 V cross bifurcations)."""
+    (1.1-1.9 s median on the 4x4 over four bench runs, where the paths from 0 V cross bifurcations)."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3

@@ -262,7 +262,9 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
       warm settles follow;
     - ``via_step``: from that drive's state to the target in one step (the dynamic overshoot of a
       sudden change can carry the rods over an energy barrier that a slow change does not);
-    - ``direct``: from rest to the target in one step.
+    - ``direct``: from rest to the target in one step;
+
+    and ``via_step_settled_on``: the ``via_step`` state settled once more (does it stay?).
 
     The corotational model's answers along the same paths are alongside (``corot_*``: node heights
     from its 0 V state, mm); ``fine_*_dz_mm`` are the fine heights from the 0 V state of the mesh
@@ -296,6 +298,8 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
     else:
         fine.restore(at_via)
         record("via_step", fine.settle(i_target))
+    # settled on from there: an equilibrium stays where it is, an unfinished settle moves on
+    record("via_step_settled_on", fine.settle(i_target))
     record("direct", fine.settle(i_target, from_rest=True))
     ends = np.array([out[k]["node_z_mm"] for k in ("via_ramp", "via_step", "direct")])  # type: ignore[index]
     out["fine_spread_mm"] = float((ends.max(axis=0) - ends.min(axis=0)).max())
