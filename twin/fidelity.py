@@ -267,12 +267,13 @@ def main(argv: list[str] | None = None) -> int:
         out["corot_response_curve_2x2"] = response_curve(mesh["sample"], piece_mm=args.piece_mm)
         out["corot_path_spread_2x2_slack"] = path_spread(mesh["sample"], list(SLACK_DRIVE_2X2), piece_mm=args.piece_mm)
         paths_file = DATA / "fine_paths_2x2.json"
-        if paths_file.exists():
-            ref = json.loads(paths_file.read_text())["paths"][0]
+        for ref in json.loads(paths_file.read_text())["paths"] if paths_file.exists() else []:
             spec = PathSpec(ref["sample"], tuple(ref["target_volts"]), ref["via_seed"], ref["via_index"],
                             ref["ramp_steps"])
-            out["load_paths_2x2"] = {k: {"fine_mm": ref[f"fine_{k}_dz_mm"], "corot_mm": v.tolist()}
-                                     for k, v in corot_paths(spec, args.piece_mm).items() if f"fine_{k}_dz_mm" in ref}
+            out.setdefault("load_paths_2x2", []).append(
+                {"target_volts": ref["target_volts"], "via_index": ref["via_index"], "ramp_steps": ref["ramp_steps"],
+                 **{k: {"fine_mm": ref[f"fine_{k}_dz_mm"], "corot_mm": v.tolist()}
+                    for k, v in corot_paths(spec, args.piece_mm).items() if f"fine_{k}_dz_mm" in ref}})
         out["corot_compliance_2x2_taut"] = node_compliance(mesh["sample"], vs[1])
         out["corot_compliance_2x2_slack"] = node_compliance(mesh["sample"], list(SLACK_DRIVE_2X2))
         four = random_drive(np.random.default_rng(5), build_network(get_sample("4x4")).current_matrix)
@@ -300,9 +301,13 @@ def main(argv: list[str] | None = None) -> int:
             ps = out[key]
             print(f"corot {label}: node heights reached along 7 load paths spread by {ps['spread_mm']:.4f} mm"
                   f" ({100 * ps['spread_over_max_u']:.1f}% of the largest)")
-    for k, row in out.get("load_paths_2x2", {}).items():
-        print(f"2x2 load path {k.replace('_', ' ')} (twin.reference --what paths): fine {np.round(row['fine_mm'], 3)}  "
-              f"corot {np.round(row['corot_mm'], 3)}")
+    for check in out.get("load_paths_2x2", []):
+        print(f"2x2 load paths to {check['target_volts']} (twin.reference --what paths; via random drive "
+              f"{check['via_index']}, ramp of {check['ramp_steps']}):")
+        for k in ("direct", "via_step", "via_ramp"):
+            if k in check and (k != "via_ramp" or check["ramp_steps"] > 1):
+                fine, corot = np.round(check[k]["fine_mm"], 3), np.round(check[k]["corot_mm"], 3)
+                print(f"  {k.replace('_', ' ')}: fine {fine}  corot {corot}")
     for key, label in (("corot_compliance_2x2_taut", f"2x2 at {vs[1]}"),
                        ("corot_compliance_2x2_slack", f"2x2 at {list(SLACK_DRIVE_2X2)}")):
         if key in out:
