@@ -246,7 +246,8 @@ def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
     the reference's own undamped step from the 0 V state to W0 = S0 = 3 V ends in a state that
     stays put when the rods are then damped and settled on (an equilibrium, not an unfinished
     settle), and that is more than 5% of the largest displacement from the state the damped
-    paths all reach: the physics has several stable states on this drive."""
+    paths all reach: the physics has several stable states on this drive. The same undamped step
+    taken from rest ends in the damped paths' state, and stays there when damped."""
     data = json.loads((DATA / "fine_paths_2x2.json").read_text())
     zero, paths = data["zero_step"][0], _paths_data()[0]
     assert zero["target_volts"] == paths["target_volts"]
@@ -258,6 +259,11 @@ def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
     other = np.array(paths["direct"]["node_z_mm"])
     assert float(np.abs(damped - other).max()) > 0.05 * scale
     np.testing.assert_allclose(base, -0.367, atol=0.005)  # the mesh reference's 0 V state
+    # the same undamped step from rest (not from the sagged 0 V state) ends in the first state
+    assert zero["from_rest"]["converged"] and zero["from_rest_then_damped"]["converged"]
+    rest, rest_damped = np.array(zero["from_rest"]["node_z_mm"]), np.array(zero["from_rest_then_damped"]["node_z_mm"])
+    assert float(np.abs(rest_damped - rest).max()) < 0.002 * scale
+    assert float(np.abs(rest - other).max()) < 0.01 * scale
 
 
 def test_reference_cli_refuses_a_malformed_target_before_running_anything(capsys):

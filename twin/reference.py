@@ -317,7 +317,9 @@ def zero_step_case(sample_name: str = "2x2-nonlinear", target_volts: tuple[float
                    vertex_damping: float = PATH_VERTEX_DAMPING) -> dict[str, object]:
     """The reference's own path (undamped, as ``mesh_cases``): the 0 V state, then ``target_volts``
     in one step; then the same rods with ``vertex_damping`` switched on, settled again: an
-    equilibrium stays where it is, an unfinished settle moves on. Absolute node heights (mm)."""
+    equilibrium stays where it is, an unfinished settle moves on. Then the same two settles with
+    the step taken from rest instead (``from_rest``, ``from_rest_then_damped``). Absolute node
+    heights (mm)."""
     sample = get_sample(sample_name)
     net_current = _currents(sample, target_volts)
     settings = FineSettings(ds_mm=ds_mm, timestep_ms=timestep_ms, mass_scale=mass_scale, max_steps=150_000)
@@ -328,6 +330,10 @@ def zero_step_case(sample_name: str = "2x2-nonlinear", target_volts: tuple[float
         out[key] = _record(sample_name, key, r)
     fine.set_vertex_damping(vertex_damping)
     out["then_damped"] = _record(sample_name, "then_damped", fine.settle(net_current))
+    fine.set_vertex_damping(0.0)  # the same undamped step, but from rest (flat rods, no gravity sag yet)
+    out["from_rest"] = _record(sample_name, "from_rest", fine.settle(net_current, from_rest=True))
+    fine.set_vertex_damping(vertex_damping)
+    out["from_rest_then_damped"] = _record(sample_name, "from_rest_then_damped", fine.settle(net_current))
     return out
 
 
@@ -356,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
     p.add_argument("--what", choices=("beam", "mesh", "all", "paths", "zero-step"), default="beam",
                    help="paths: the 2x2 load-path check (path_cases, then zero_step_case; ~1.5 h); "
-                        "zero-step: only its second part (~25 min)")
+                        "zero-step: only its second part (~35 min)")
     p.add_argument("--target", type=_volts, default=SLACK_DRIVE_2X2,
                    help="paths: the drive (comma-separated port volts) the paths end at; another than the default "
                         "skips the zero-step part")
