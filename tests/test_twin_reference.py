@@ -272,7 +272,11 @@ def test_reference_cli_refuses_a_malformed_target_before_running_anything(capsys
     with pytest.raises(SystemExit) as exc:
         main(["--what", "paths", "--target", "2,2,x", "--out", "/nonexistent/never.json"])
     assert exc.value.code == 2
-    assert "expected comma-separated port volts, got '2,2,x'" in capsys.readouterr().err
+    assert "expected comma-separated finite port volts, got '2,2,x'" in capsys.readouterr().err
+    for bad in (["--target", "2,nan,2"], ["--via-index", "-1"]):
+        with pytest.raises(SystemExit):
+            main(["--what", "paths", *bad, "--out", "/nonexistent/never.json"])
+        assert f"got '{bad[1]}'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--what", "paths", "--target", "2,2,2", "--out", "/nonexistent/never.json"])
     assert "--target: expected 8 port volts (the 2x2-nonlinear's ports), got 3" in capsys.readouterr().err

@@ -351,9 +351,18 @@ def _record(sample_name: str, key: str, r: FineResult) -> dict[str, object]:
 
 def _volts(text: str) -> tuple[float, ...]:
     try:
-        return tuple(float(v) for v in text.split(","))
+        volts = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated port volts, got {text!r}") from None
+        volts = (float("nan"),)
+    if not all(np.isfinite(volts)):
+        raise argparse.ArgumentTypeError(f"expected comma-separated finite port volts, got {text!r}")
+    return volts
+
+
+def _index(text: str) -> int:
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"expected a random drive's index (0, 1, ...), got {text!r}")
+    return int(text)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -366,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--target", type=_volts, default=SLACK_DRIVE_2X2,
                    help="paths: the drive (comma-separated port volts) the paths end at; another than the default "
                         "skips the zero-step part")
-    p.add_argument("--via-index", type=int, default=2,
+    p.add_argument("--via-index", type=_index, default=2,
                    help="paths: which random drive of default_rng(0) the via paths start from")
     p.add_argument("--ramp-steps", type=int, default=8, help="paths: steps of the quasi-static ramp (1: the step only)")
     p.add_argument("--vertex-damping", type=float, default=PATH_VERTEX_DAMPING,
