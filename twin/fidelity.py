@@ -180,13 +180,17 @@ class PathSpec:
     via_index: int = 2
     ramp_steps: int = 8
 
+    def target_currents(self) -> NDArray[np.float64]:
+        """The beam currents (mA) under ``target_volts``."""
+        return np.asarray(build_network(get_sample(self.sample)).current_matrix @ np.asarray(self.target_volts, float))
+
     def currents(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
                                 list[NDArray[np.float64]]]:
         """The via drive's volts, its beam currents (mA), the target's, and the ramp's."""
         a = build_network(get_sample(self.sample)).current_matrix
         rng = np.random.default_rng(self.via_seed)
         via = [random_drive(rng, a) for _ in range(self.via_index + 1)][self.via_index]
-        i_via, i_target = a @ via, a @ np.asarray(self.target_volts, dtype=float)
+        i_via, i_target = a @ via, self.target_currents()
         n = self.ramp_steps
         return via, i_via, i_target, [i_via + (i_target - i_via) * k / n for k in range(1, n + 1)]
 

@@ -39,12 +39,10 @@ from numpy.typing import NDArray
 
 from twin.actuation.field import FieldSpec, field_at
 from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
-from twin.fidelity import SLACK_DRIVE_2X2, beam_currents_for
+from twin.fidelity import DATA, SLACK_DRIVE_2X2, PathSpec, beam_currents_for, corot_paths
 from twin.models.device import device_xml, nodes_on_rods
 from twin.samples import Sample, get_sample
 from twin.statics.superelement import GRAVITY_MM_MS2
-
-DATA_DIR = Path(__file__).resolve().parent.parent / "tests" / "data"
 
 
 @dataclass(frozen=True)
@@ -269,8 +267,6 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
     The corotational model's answers along the same paths are alongside (``corot_*``: node heights
     from its 0 V state, mm); ``fine_*_dz_mm`` are the fine heights from the 0 V state of the mesh
     reference data (``tests/data/fine_reference_2x2.json``) where its settings are these."""
-    from twin.fidelity import PathSpec, corot_paths
-
     sample = get_sample(sample_name)
     spec = PathSpec(sample_name, target_volts, via_seed, via_index, ramp_steps)
     via, i_via, i_target, ramp = spec.currents()
@@ -303,7 +299,7 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
     record("direct", fine.settle(i_target, from_rest=True))
     ends = np.array([out[k]["node_z_mm"] for k in ("via_ramp", "via_step", "direct")])  # type: ignore[index]
     out["fine_spread_mm"] = float((ends.max(axis=0) - ends.min(axis=0)).max())
-    ref = DATA_DIR / "fine_reference_2x2.json"
+    ref = DATA / "fine_reference_2x2.json"
     mesh = json.loads(ref.read_text())["mesh"][0] if ref.exists() else {}
     statics = ("ds_mm", "timestep_ms", "mass_scale", "gravity", "follower")  # (damping changes the path only)
     if mesh.get("sample") == sample_name and all(mesh["settings"].get(n) == settings.__dict__[n] for n in statics):
@@ -321,7 +317,7 @@ def zero_step_case(sample_name: str = "2x2-nonlinear", target_volts: tuple[float
     the step taken from rest instead (``from_rest``, ``from_rest_then_damped``). Absolute node
     heights (mm)."""
     sample = get_sample(sample_name)
-    net_current = _currents(sample, target_volts)
+    net_current = PathSpec(sample_name, target_volts).target_currents()
     settings = FineSettings(ds_mm=ds_mm, timestep_ms=timestep_ms, mass_scale=mass_scale, max_steps=150_000)
     fine = FineModel(sample, FieldSpec(), settings)
     out: dict[str, object] = {"sample": sample_name, "target_volts": list(target_volts), "settings": settings.__dict__,
@@ -335,12 +331,6 @@ def zero_step_case(sample_name: str = "2x2-nonlinear", target_volts: tuple[float
     fine.set_vertex_damping(vertex_damping)
     out["from_rest_then_damped"] = _record(sample_name, "from_rest_then_damped", fine.settle(net_current))
     return out
-
-
-def _currents(sample: Sample, volts: tuple[float, ...]) -> NDArray[np.float64]:
-    from twin.actuation.network import build_network
-
-    return np.asarray(build_network(sample).current_matrix @ np.asarray(volts, dtype=float))
 
 
 def _record(sample_name: str, key: str, r: FineResult) -> dict[str, object]:
@@ -371,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
     p.add_argument("--what", choices=("beam", "mesh", "all", "paths", "zero-step"), default="beam",
                    help="paths: the 2x2 load-path check (path_cases, then zero_step_case; ~1.5 h); "
-                        "zero-step: only its second part (~35 min)")
+                        "zero-step: only its second part (~27 min)")
     p.add_argument("--target", type=_volts, default=SLACK_DRIVE_2X2,
                    help="paths: the drive (comma-separated port volts) the paths end at; another than the default "
                         "skips the zero-step part")
