@@ -52,6 +52,12 @@ def test_generator_rules_reproduce_jax_on_a_small_function(tmp_path, monkeypatch
     assert np.abs(got - np.asarray(want)).max() < 1e-12 * np.abs(np.asarray(want)).max()
     # cached: a second call loads the library instead of generating it
     assert ckernel.compile_piecewise("small", _small, (np.zeros(8), p), "test").library == k.library
+    # the pieces of a block (ckernel.WIDTH lanes) do not interact: any order, and any count (a
+    # last block that is not full repeats its last piece), gives every piece the same bits
+    order = rng.permutation(50)
+    assert np.array_equal(k(xs[order], ps["t"][order].reshape(50, -1)), got[order])
+    for n in (1, ckernel.WIDTH - 1, ckernel.WIDTH + 1, 2 * ckernel.WIDTH):
+        assert np.array_equal(k(xs[7:7 + n], ps["t"][7:7 + n].reshape(n, -1)), got[7:7 + n]), n
 
 
 def test_kernels_are_off_when_asked_or_without_a_compiler(monkeypatch):

@@ -5,9 +5,11 @@ differentiates them. Batched over ~1200 small pieces, XLA's CPU code runs them a
 Gflop/s. This module traces the *unbatched* function to a jaxpr, evaluates the jaxpr on symbolic
 scalars (every array element one node of an expression graph, hash-consed so that equal
 subexpressions are one node, constants folded so that the zeros and ones of forward-mode
-derivatives prune themselves away), and writes the graph as one C function of scalar
-statements, which a C compiler turns into code several times faster than XLA's here
-(``METATWIN_KERNEL=jax metatwin bench twin`` against ``metatwin bench twin``). The C is generated
+derivatives prune themselves away), and writes the graph as one C function of vector
+statements (GCC's vector extension, which clang reads too): each computes one scalar of the
+graph for WIDTH pieces at once, one piece a lane, and OpenMP loops over the blocks of pieces. A
+C compiler turns it into code several times faster than XLA's here (``METATWIN_KERNEL=jax
+metatwin bench twin`` against ``metatwin bench twin``). The C is generated
 from the JAX reference each time the reference changes (the cache key hashes the source), so
 there is no second implementation to keep in step; ``tests/test_twin_corot.py`` checks the
 compiled kernels against JAX.
@@ -327,8 +329,17 @@ class _Evaluator:
 # C source
 
 
-def _c_source(graph: _Graph, outputs: list[_Node], name: str, n_groups: int) -> str:
-    """One C function of the graph (inputs ``x0..x{n_groups-1}``, outputs ``y``) and its loop."""
+#: pieces one call of the generated function computes, one per lane of GCC's vector extension
+#: (``vector_size``): every scalar statement becomes one vector statement, so the lanes run the
+#: same operations in the same order as scalar code would, and with contraction off
+#: (``-ffp-contract=off``: no fused multiply-adds) the answers do not depend on the width or the
+#: instruction set (4 doubles: one AVX register; without AVX the compiler splits it in two)
+WIDTH = 4
+
+
+def _c_source(graph: _Graph, outputs: list[_Node], name: str, n_in: Sequence[int]) -> str:
+    """One C function of the graph on WIDTH pieces at once (inputs: one vector per value of the
+    argument groups, ``n_in`` values each; outputs ``y``) and the loop over blocks of pieces."""
     seen: set[int] = set()
     stack = list(outputs)
     while stack:
@@ -336,43 +347,69 @@ def _c_source(graph: _Graph, outputs: list[_Node], name: str, n_groups: int) -> 
         if n.id not in seen:
             seen.add(n.id)
             stack.extend(n.args)
+    offsets = [sum(n_in[:k]) for k in range(len(n_in))]
 
-    def ref(n: _Node) -> str:
+    def ref(n: _Node, vector: bool = False) -> str:
+        """A node as an operand (``vector``: a constant broadcast, where no scalar may stand)."""
         if n.op == "c":
             if not math.isfinite(n.val):
-                return "NAN" if math.isnan(n.val) else ("INFINITY" if n.val > 0 else "(-INFINITY)")
-            return f"({n.val!r})"
+                lit = "NAN" if math.isnan(n.val) else ("INFINITY" if n.val > 0 else "(-INFINITY)")
+            else:
+                lit = f"({n.val!r})"
+            return f"((V){{}} + {lit})" if vector else lit
         if n.op == "in":
             group, index = n.val
-            return f"x{group}[{index}]"
+            return f"xb[{offsets[group] + index}]"
         return f"t{n.id}"
 
-    binary = {"+": "+", "-": "-", "*": "*", "/": "/", "<": "<", ">": ">", "==": "=="}
+    binary = {"+": "+", "-": "-", "*": "*", "/": "/"}
     lines = []
     for i in sorted(seen):  # ids are a topological order: arguments are made first
         n = graph.nodes[i]
         if n.op in ("c", "in"):
             continue
-        a = [ref(x) for x in n.args]
-        if n.op in binary:
-            e = f"{a[0]} {binary[n.op]} {a[1]}"
+        if n.op in ("<", ">", "=="):  # a lane mask (-1 or 0), only ever the predicate of a select
+            lines.append(f"  const VL t{n.id} = {ref(n.args[0], True)} {n.op} {ref(n.args[1], True)};")
+            continue
+        if n.op == "sel":
+            p, false, true = n.args
+            mask = ref(p) if p.op in ("<", ">", "==") else f"({ref(p, True)} != 0.0)"
+            e = f"vsel({mask}, {ref(false, True)}, {ref(true, True)})"
+        elif n.op in binary:  # (constant folding leaves a vector on at least one side)
+            e = f"{ref(n.args[0])} {binary[n.op]} {ref(n.args[1])}"
         elif n.op == "neg":
-            e = f"-{a[0]}"
-        elif n.op == "sel":
-            e = f"({a[0]} != 0.0) ? {a[2]} : {a[1]}"
+            e = f"-{ref(n.args[0])}"
         else:
-            e = f"{n.op}({', '.join(a)})"
-        lines.append(f"  const double t{n.id} = {e};")
-    lines += [f"  y[{j}] = {ref(n)};" for j, n in enumerate(outputs)]
-    xs = ", ".join(f"const double* restrict x{k}" for k in range(n_groups))
-    loop_args = ", ".join(f"const double* x{k}, long s{k}" for k in range(n_groups))
-    call = ", ".join(f"x{k} + i * s{k}" for k in range(n_groups))
+            e = f"v{n.op}({', '.join(ref(x, True) for x in n.args)})"
+        lines.append(f"  const V t{n.id} = {e};")
+    lines += [f"  yb[{j}] = {ref(n, True)};" for j, n in enumerate(outputs)]
+    w, n_all, n_out = WIDTH, sum(n_in), len(outputs)
+    lanes = f"for (int l = 0; l < {w}; ++l)"
+    math1 = "".join(f"static inline V v{f}(V a) {{ V r; {lanes} r[l] = {f}(a[l]); return r; }}\n"
+                    for f in ("sqrt", "sin", "cos"))
+    loop_args = ", ".join(f"const double* x{k}, long s{k}" for k in range(len(n_in)))
+    gather = "".join(
+        f"    for (long j = 0; j < {n_in[k]}; ++j) {lanes} xb[{offsets[k]} + j][l] = x{k}[p[l] * s{k} + j];\n"
+        for k in range(len(n_in)))
     return (
         "#include <math.h>\n"
-        f"static void {name}_one({xs}, double* restrict y) {{\n" + "\n".join(lines) + "\n}\n"
+        f"typedef double V __attribute__((vector_size({8 * w})));\n"
+        f"typedef long long VL __attribute__((vector_size({8 * w})));\n"
+        "static inline V vsel(VL m, V f, V t) { return (V)(((VL)t & m) | ((VL)f & ~m)); }\n"
+        + math1
+        + f"static inline V vatan2(V a, V b) {{ V r; {lanes} r[l] = atan2(a[l], b[l]); return r; }}\n"
+        f"static void {name}_block(const V* restrict xb, V* restrict yb) {{\n" + "\n".join(lines) + "\n}\n"
         f"void {name}(long n, {loop_args}, double* y, long sy) {{\n"
         "  #pragma omp parallel for schedule(static)\n"
-        f"  for (long i = 0; i < n; ++i) {name}_one({call}, y + i * sy);\n"
+        f"  for (long b = 0; b < (n + {w - 1}) / {w}; ++b) {{\n"
+        f"    V xb[{n_all}], yb[{n_out}];\n"
+        f"    long p[{w}];  /* the block's pieces; the last block repeats its last piece */\n"
+        f"    {lanes} p[l] = b * {w} + l < n ? b * {w} + l : n - 1;\n"
+        + gather +
+        f"    {name}_block(xb, yb);\n"
+        f"    for (int l = 0; l < {w} && b * {w} + l < n; ++l)\n"
+        f"      for (long j = 0; j < {n_out}; ++j) y[(b * {w} + l) * sy + j] = yb[j][l];\n"
+        "  }\n"
         "}\n"
     )
 
@@ -419,8 +456,21 @@ def cache_dir() -> str:
 
 
 #: bumped when the generator's output changes for the same JAX function
-GENERATOR_VERSION = 1
-FLAGS = ("-O1", "-fPIC", "-shared")
+GENERATOR_VERSION = 2
+#: no fused multiply-adds (``-ffp-contract=off``): every operation rounds as the scalar IEEE one
+#: does, so the kernels give the same bits on every x86-64 machine, with or without AVX
+FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
+
+
+def _isa_flags() -> tuple[str, ...]:
+    """``-mavx2`` where this CPU has AVX2 (Linux x86-64: one 256-bit register holds a block's
+    WIDTH lanes), else nothing (the compiler splits the vectors into its widest registers)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return ()
+    return ("-mavx2",) if "avx2" in flags else ()
 
 
 def compile_piecewise(name: str, fn: Callable[..., Any], example: Sequence[Any], key_text: str) -> Kernel | None:
@@ -437,7 +487,8 @@ def compile_piecewise(name: str, fn: Callable[..., Any], example: Sequence[Any],
     flat_args = [jax.tree.leaves(a) for a in example]
     n_in = tuple(sum(int(np.size(x)) for x in leaves) for leaves in flat_args)
     shapes = [[np.shape(x) for x in leaves] for leaves in flat_args]
-    digest = hashlib.sha256(repr((key_text, shapes, GENERATOR_VERSION, jax.__version__, FLAGS, cc)).encode())
+    digest = hashlib.sha256(repr((key_text, shapes, GENERATOR_VERSION, jax.__version__, FLAGS, _isa_flags(), WIDTH,
+                                  cc)).encode())
     lib_path = os.path.join(cache_dir(), f"{name}-{digest.hexdigest()[:16]}.so")
     n_out_path = lib_path + ".nout"
     if not (os.path.exists(lib_path) and os.path.exists(n_out_path)):
@@ -467,6 +518,7 @@ def _build(name: str, fn: Callable[..., Any], example: Sequence[Any], lib_path: 
     closed = jax.make_jaxpr(fn)(*example)
     graph = _Graph()
     args: list[Any] = []
+    n_in: list[int] = []
     for group, arg in enumerate(example):
         leaves = jax.tree.leaves(arg)
         offset, sym = 0, []
@@ -477,19 +529,22 @@ def _build(name: str, fn: Callable[..., Any], example: Sequence[Any], lib_path: 
             offset += a.size
             sym.append(a)
         args.extend(sym)
+        n_in.append(offset)
     evaluator = _Evaluator(graph)
     outs = evaluator.run(closed.jaxpr, closed.consts, args)
     flat: list[_Node] = []
     for o in outs:
         flat.extend(evaluator.obj(o).ravel().tolist())
-    src = _c_source(graph, flat, name, len(example))
+    src = _c_source(graph, flat, name, n_in)
     os.makedirs(os.path.dirname(lib_path), exist_ok=True)
     with tempfile.TemporaryDirectory(dir=os.path.dirname(lib_path)) as tmp:
         c_path, so_path = os.path.join(tmp, f"{name}.c"), os.path.join(tmp, f"{name}.so")
         with open(c_path, "w") as f:
             f.write(src)
-        for omp in (("-fopenmp",), ()):  # without OpenMP where the compiler lacks it: one thread
-            done = subprocess.run([cc, *FLAGS, *omp, "-o", so_path, c_path, "-lm"], capture_output=True)
+        isa = _isa_flags()
+        # without the AVX flag, or OpenMP, where the compiler lacks them (no OpenMP: one thread)
+        for extra in dict.fromkeys(((*isa, "-fopenmp"), ("-fopenmp",), ())):
+            done = subprocess.run([cc, *FLAGS, *extra, "-o", so_path, c_path, "-lm"], capture_output=True)
             if done.returncode == 0:
                 break
         else:
