@@ -73,3 +73,18 @@ def test_export_loads_in_plain_mujoco(tmp_path, capsys):
     model = mujoco.MjModel.from_xml_path(str(out))
     names = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)}
     assert {"left", "right"} <= names
+
+
+def test_response_runs_on_the_twins_model_and_on_the_superelements_by_name(capsys):
+    """``metatwin response`` steps the twin's own model (default: corotational); the superelement
+    model, asked for by name, answers too, stiffer (a higher first mode)."""
+    args = ["response", "--sample", "2x2-nonlinear", "--volts", "2,2,0,0,0,0,0,0", "--duration-ms", "10",
+            "--dt-ms", "0.5", "--json"]
+    assert main(args) == 0
+    corot = json.loads(capsys.readouterr().out)
+    assert corot["model"] == "corot" and len(corot["t_ms"]) == 21
+    assert len(corot["node_dz_mm"]) == 21 and len(corot["node_dz_mm"][0]) == 4
+    assert max(corot["final_dz_mm"]) > 1.0 and corot["f1_hz"] > 0
+    assert main([*args, "--set", "sim.model=superelement"]) == 0
+    sup = json.loads(capsys.readouterr().out)
+    assert sup["model"] == "superelement" and sup["f1_hz"] > corot["f1_hz"]

@@ -197,16 +197,6 @@ def test_twin_backend_runs_the_corotational_model_and_renders_it():
         open_twin(s, sim=SimSpec(model="bogus"))
 
 
-def test_time_response_refuses_the_corotational_model_with_a_clear_error():
-    from control.errors import ConfigError
-    from twin.dynamics import step_response
-
-    red = build_corot(get_sample("2x2-nonlinear"), FieldSpec(), piece_mm=2.0)
-    zero = np.zeros(len(red.sample.beams))
-    with pytest.raises(ConfigError, match="superelement"):
-        step_response(red, zero, zero + 1.0)
-
-
 def test_load_path_rest_makes_the_shape_a_function_of_the_volts():
     """The 2x2's wide legs have several stable states where segments are slack (README,
     "Load-path dependence"): at W0 = S0 = 3 V the default warm settle ends in another state after

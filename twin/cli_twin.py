@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -122,15 +121,12 @@ def _settle(args: argparse.Namespace) -> int:
 def _response(args: argparse.Namespace) -> int:
     from twin.backend import open_twin
     from twin.dynamics import Damping, step_response
-    from twin.overrides import parse_assignments
 
     cfg = _config(args)
     volts = parse_volts(args.volts, cfg.sample.n_ports)
     before = parse_volts(args.from_volts, cfg.sample.n_ports)
     damping = Damping() if args.zeta is None else Damping(zeta=args.zeta)
-    # the time response is the superelement model's (with mass); the corotational model, the
-    # default for statics, has none: asked for by name, it is refused (twin.dynamics)
-    sim = cfg.sim if "sim.model" in parse_assignments(args.set) else dataclasses.replace(cfg.sim, model="superelement")
+    sim = cfg.sim  # the twin's model (default corot: twin.dynamics_corot; superelement: twin.dynamics)
     twin = open_twin(cfg.sample, field=cfg.field, perturbation=cfg.perturbation, camera=cfg.camera,
                      sim=sim)  # the twin's own network and condensed model (nothing rendered)
     a = twin.network.current_matrix
@@ -144,7 +140,7 @@ def _response(args: argparse.Namespace) -> int:
         "final_dz_mm": r.final_dz_mm.tolist(), "t_ms": r.t_ms.tolist(),
         "node_dz_mm": r.node_dz_mm.round(6).tolist(), "wall_s": time.perf_counter() - t0,
     }
-    lines = [f"first mode {r.f1_hz:.1f} Hz, damping ratio {damping.zeta}",
+    lines = [f"{sim.model} model: first mode {r.f1_hz:.1f} Hz, damping ratio {damping.zeta}",
              f"90% rise {r.rise90_ms:.1f} ms, within 5% after {r.settle5_ms:.1f} ms"]
     _emit(args, out, lines)
     return 0

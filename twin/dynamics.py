@@ -1,4 +1,7 @@
-"""Time response of the twin to a voltage step: the fast model's equations of motion.
+"""Time response of the twin to a voltage step: the fast models' equations of motion.
+
+For the corotational model (the twin's default) see ``twin.dynamics_corot``, which this module's
+:func:`step_response` calls; what follows is the superelement model's.
 
 ``M q'' + D q' + grad E(q) = 0`` on the condensed model: ``M`` the condensed (Guyan) mass of the
 rods (mg), ``E`` the same total potential energy whose minimum is the static equilibrium (so the
@@ -66,6 +69,14 @@ class Response:
     settle5_ms: float
 
 
+def rayleigh(damping: Damping, w1_rad_ms: float) -> tuple[float, float]:
+    """Rayleigh coefficients ``alpha`` (1/ms) and ``beta`` (ms) that give the damping ratio
+    ``zeta(w) = alpha / (2 w) + beta w / 2`` equal to ``damping.zeta`` at the first mode ``w1``
+    (rad/ms) and at ``hi_ratio`` times it."""
+    w1, w2 = w1_rad_ms, damping.hi_ratio * w1_rad_ms
+    return 2 * damping.zeta * w1 * w2 / (w1 + w2), 2 * damping.zeta / (w1 + w2)
+
+
 def first_frequency_hz(red: Reduced, k0: sp.spmatrix) -> float:
     """Lowest natural frequency (Hz) of the tangent ``k0`` (mN/mm) with the condensed mass (mg)."""
     w2 = la.eigh(k0.toarray(), red.mass.toarray(), eigvals_only=True, subset_by_index=[0, 0])[0]
@@ -81,14 +92,14 @@ def step_response(
     damping: Damping = Damping(),
     tol_mm: float = 1e-7,
 ) -> Response:
-    """Response to a step of beam currents (mA) from the equilibrium under ``current_from_ma``."""
+    """Response to a step of beam currents (mA) from the equilibrium under ``current_from_ma``,
+    on either fast model."""
     if not (duration_ms > 0 and dt_ms > 0 and dt_ms <= duration_ms):
         raise ConfigError(f"response: need 0 < dt_ms <= duration_ms, got dt {dt_ms}, duration {duration_ms}")
-    if not isinstance(red, Reduced):
-        # the corotational model's Newmark steps do not converge with this plain Newton (its energy
-        # is far from quadratic beyond ~0.05 mm): not offered rather than wrong
-        raise ConfigError("response: the time response needs sim.model=superelement (the corotational "
-                          "model has statics only)")
+    if not isinstance(red, Reduced):  # the twin's default, geometrically exact model
+        from twin.dynamics_corot import corot_step_response
+
+        return corot_step_response(red, current_from_ma, current_to_ma, duration_ms, dt_ms, damping, tol_mm)
     solve_static, Assembler, element_loads = solver.solve_static, solver.Assembler, solver.element_loads
     q0 = solve_static(red, current_from_ma, tol_mm=tol_mm).q
     q_end = solve_static(red, current_to_ma, q0, tol_mm=tol_mm).q
@@ -96,10 +107,7 @@ def step_response(
     _, _, k0 = asm0.terms(q0)
     m = red.mass.tocsc()
     w1 = 2 * np.pi * first_frequency_hz(red, k0) * 1e-3  # rad/ms
-    w2 = damping.hi_ratio * w1
-    # zeta(w) = alpha / (2 w) + beta w / 2 equal to zeta at w1 and w2
-    alpha = 2 * damping.zeta * w1 * w2 / (w1 + w2)
-    beta = 2 * damping.zeta / (w1 + w2)
+    alpha, beta = rayleigh(damping, w1)
     d = (alpha * m + beta * k0).tocsc()
     asm = Assembler(red, element_loads(red, np.asarray(current_to_ma, dtype=float)))
     n_steps = round(duration_ms / dt_ms)

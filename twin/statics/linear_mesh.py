@@ -16,6 +16,8 @@ Units: mm, mN, mA, T.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -36,6 +38,31 @@ def linear_node_dz_mm(sample: Sample, beam_current_ma: NDArray[np.float64], fiel
     (mA, ``sample.beams`` order) in the field (default: ``FieldSpec()``) and, with ``gravity``,
     its weight."""
     field_spec = FieldSpec() if field_spec is None else field_spec
+    rods, stiff, t, node_row = _assemble(sample, ds_mm, node_joint)
+    n = stiff.shape[0]
+    offset = np.cumsum([0] + [6 * len(r.points) for r in rods])
+    force = np.zeros(n)
+    cur = np.asarray(beam_current_ma, dtype=float)
+    lam = line_mass_mg_per_mm(sample)
+    for rod, o in zip(rods, offset, strict=False):
+        pts = rod.points
+        edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
+        f = vertex_forces_mn(edge_forces_mn(pts, cur[edge_beam], field_at(field_spec, 0.5 * (pts[1:] + pts[:-1]))))
+        if gravity:
+            seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+            f[:-1, 2] -= 0.5 * lam * seg * GRAVITY_MM_MS2
+            f[1:, 2] -= 0.5 * lam * seg * GRAVITY_MM_MS2
+        idx = o + 6 * np.arange(len(pts))
+        for a in range(3):
+            force[idx + a] += f[:, a]
+    u = t @ spla.spsolve((t.T @ stiff @ t).tocsc(), t.T @ force)
+    return np.array([u[node_row[k] + 2] for k in range(len(sample.node_names))])
+
+
+def _assemble(sample: Sample, ds_mm: float, node_joint: str) -> tuple[list[Any], sp.csr_matrix, sp.csr_matrix,
+                                                                       dict[int, int]]:
+    """The rods, the stiffness of all their vertex dofs (6 a vertex, rod after rod), the map ``T``
+    from the free dofs to them (clamps and crossing ties applied) and each node's first dof."""
     if node_joint not in ("pin", "rigid"):
         raise ConfigError(f"node_joint must be 'pin' or 'rigid', got {node_joint!r}")
     rods = rod_pieces(sample, ds_mm)
@@ -76,19 +103,23 @@ def linear_node_dz_mm(sample: Sample, beam_current_ma: NDArray[np.float64], fiel
     keep = column[target] >= 0
     t = sp.csr_matrix((np.ones(int(keep.sum())), (np.flatnonzero(keep), column[target[keep]])),
                       shape=(n, len(free)))
-    force = np.zeros(n)
-    cur = np.asarray(beam_current_ma, dtype=float)
+    return rods, stiff, t, node_row
+
+
+def linear_first_frequency_hz(sample: Sample, *, ds_mm: float = 0.1, node_joint: str = "pin") -> float:
+    """The lowest natural frequency (Hz) of the flat mesh without loads: its stiffness with the
+    rods' mass lumped on their vertices (half of each edge's to either end; translations only),
+    ``K u = w^2 M u`` by shift-invert Lanczos: the reference for the fast models' masses."""
+    rods, stiff, t, _ = _assemble(sample, ds_mm, node_joint)
     lam = line_mass_mg_per_mm(sample)
+    mass = np.zeros(stiff.shape[0])
+    offset = np.cumsum([0] + [6 * len(r.points) for r in rods])
     for rod, o in zip(rods, offset, strict=False):
-        pts = rod.points
-        edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
-        f = vertex_forces_mn(edge_forces_mn(pts, cur[edge_beam], field_at(field_spec, 0.5 * (pts[1:] + pts[:-1]))))
-        if gravity:
-            seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-            f[:-1, 2] -= 0.5 * lam * seg * GRAVITY_MM_MS2
-            f[1:, 2] -= 0.5 * lam * seg * GRAVITY_MM_MS2
-        idx = o + 6 * np.arange(len(pts))
+        seg = np.linalg.norm(np.diff(rod.points, axis=0), axis=1)
+        vm = np.r_[0.5 * seg, 0.0] + np.r_[0.0, 0.5 * seg]
         for a in range(3):
-            force[idx + a] += f[:, a]
-    u = t @ spla.spsolve((t.T @ stiff @ t).tocsc(), t.T @ force)
-    return np.array([u[node_row[k] + 2] for k in range(len(sample.node_names))])
+            mass[o + 6 * np.arange(len(rod.points)) + a] += lam * vm
+    k_free = (t.T @ stiff @ t).tocsc()
+    m_free = (t.T @ sp.diags(mass) @ t).tocsc()
+    w2 = spla.eigsh(k_free, k=1, M=m_free, sigma=0.0, which="LM", return_eigenvectors=False)[0]
+    return float(np.sqrt(max(float(w2), 0.0)) / (2 * np.pi) * 1e3)  # rad/ms -> Hz

@@ -5,7 +5,8 @@ Each segment's centre line (edge ``ds_mm``) is split into an even number of piec
 Euler-Bernoulli frame elements condensed exactly onto its two end points
 (``twin.statics.superelement.condensed_chain``); what the corotational energy (``twin.statics.corot``)
 needs of its fine vertices is precomputed here as small tensors: the load moments of the dead
-loads and the vector-area terms of the follower Lorentz load (statics only: no mass).
+loads and the vector-area terms of the follower Lorentz load, and each piece's mass lumped onto
+its two ends (for the time response, ``twin.dynamics``).
 """
 
 from __future__ import annotations
@@ -80,6 +81,9 @@ class Pieces:
     per_ma: dict[str, F64] = field(repr=False)  # f_tot, f_p, f_t, b per mA of the piece's beam
     fixed: dict[str, F64] = field(repr=False)  # f_tot, f_p, f_t, b of gravity (b = 0)
     vertices: Vertices = field(repr=False)
+    #: (H, 2) each piece's mass (mg, point masses included) lumped onto its ends a and b, split
+    #: so that the centre of mass along the chord is kept
+    end_mass_mg: F64 = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
 
     def data(self, beam_current_ma: F64) -> dict[str, F64]:
         """The energy's per-piece arrays under the given beam currents (mA, ``sample.beams`` order)."""
@@ -132,6 +136,7 @@ def build_pieces(
     lam = line_mass_mg_per_mm(sample)
     pieces: list[Piece] = []
     seg_pts: list[F64] = []
+    end_mass: list[tuple[float, float]] = []
     for bi in range(len(sample.beams)):
         pts = segment_points(sample, bi, ds_mm)
         seg_pts.append(pts)
@@ -157,19 +162,22 @@ def build_pieces(
             if p < len(cuts) - 2:
                 w[-1] = 0.5
             vm += extra[i0 : i1 + 1] * w
+            rel = pp - pp[0]
+            frac_b = np.clip(rel @ rel[-1] / float(rel[-1] @ rel[-1]), 0.0, 1.0)  # along the chord
+            end_mass.append((float(vm @ (1.0 - frac_b)), float(vm @ frac_b)))
             f_c = np.zeros_like(f_ma)
             if gravity:
                 f_c[:, 2] = -vm * GRAVITY_MM_MS2
             b_ma = MA_MM_T_TO_MN * (seg[:, None] * b_edge[i0:i1]).sum(axis=0) / seg.sum()
             pieces.append(condense_piece(condensed_chain(sec, pp), pp, f_ma, f_c, b_ma, bi, int(i0)))
-    return _stack(tuple(pieces), tuple(seg_pts))
+    return _stack(tuple(pieces), tuple(seg_pts), np.array(end_mass).reshape(-1, 2))
 
 
 def _load_tensors(f: F64, rel: F64, t: F64) -> dict[str, F64]:
     return {"f_tot": f.sum(axis=0), "f_p": np.einsum("jk,jl->kl", f, rel), "f_t": np.einsum("jk,jlc->klc", f, t)}
 
 
-def _stack(pieces: tuple[Piece, ...], seg_pts: tuple[F64, ...]) -> Pieces:
+def _stack(pieces: tuple[Piece, ...], seg_pts: tuple[F64, ...], end_mass_mg: F64) -> Pieces:
     const: dict[str, list[F64]] = {k: [] for k in ("k", "chord", "w0", "q2", "h1", "h1p")}
     per: dict[str, list[F64]] = {k: [] for k in ("f_tot", "f_p", "f_t", "b")}
     fix: dict[str, list[F64]] = {k: [] for k in ("f_tot", "f_p", "f_t", "b")}
@@ -200,5 +208,5 @@ def _stack(pieces: tuple[Piece, ...], seg_pts: tuple[F64, ...]) -> Pieces:
         {k: np.stack(v) for k, v in const.items()},
         {k: np.stack(v) for k, v in per.items()},
         {k: np.stack(v) for k, v in fix.items()},
-        verts,
+        verts, end_mass_mg,
     )
