@@ -97,9 +97,9 @@ class _Stepper:
     (``J_e`` its local deformation's Jacobian at the current state, ``K_e`` its stiffness). That
     is Rayleigh damping that turns with the pieces: at small amplitude it is ``alpha M + beta K``,
     as for the superelements, but a rigid rotation of a piece is not damped. (Rayleigh damping
-    on the fixed starting tangent ``K0`` damped the legs' twist, which is stiff in the flat
-    state and soft once the legs tilt, some hundred times too much: the 4x4's step response crept
-    on for seconds.)
+    on the fixed starting tangent ``K0`` kept damping the legs' twist as in the flat state, where
+    it is stiff, after they had tilted, where it is soft: the 4x4's step response crept, 17.6%
+    short of the equilibrium after 150 ms.)
 
     Newton with the mixed tangent (and ``beta c_d J' K J`` for the damping, ``J`` frozen over
     the update) solves each step; a step whose updates grow, or that has not converged in
