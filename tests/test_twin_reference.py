@@ -12,7 +12,8 @@ that script and check the data and the reference's own consistency.
 What holds, and what does not (README, "Where they disagree"): in the small-signal range the
 superelement model matches the finest reference within a few %; at large deflection (≥ 5 mA on
 one beam) it is much too stiff, while the corotational model follows the fine beam and comes
-within 5% of the fine 2x2 mesh (3.6-4.9%). The 5% criteria of the twin issue that do not hold are kept as strict xfails,
+within 5% of the fine 2x2 mesh on its three cases (3.6-4.9%; 4.7% and 5.7% at the load-path
+checks' two random drives). The 5% criteria of the twin issue that do not hold are kept as strict xfails,
 so that the day a model meets them the suite says so.
 """
 
@@ -239,6 +240,36 @@ def test_corotational_2x2_ends_where_the_damped_fine_rods_do_along_every_load_pa
         fine, corot = _ends(ref, "fine"), _ends(ref, "corot")
         for k in fine:
             assert float(np.abs(corot[k] - fine[k]).max()) <= 0.05 * float(np.abs(fine[k]).max()), k
+
+
+def _via_errors() -> dict[int, float]:
+    """Per random via drive of the load-path checks (settled from the 0 V state by both models):
+    the corotational model's largest node difference from the fine rods, over the fine rods'
+    largest displacement (the fine data hold heights from flat: their 0 V state is taken off)."""
+    out = {}
+    for ref in _paths_data():
+        zero = np.array(ref["direct"]["node_z_mm"]) - np.array(ref["fine_direct_dz_mm"])
+        fine = np.array(ref["via"]["node_z_mm"]) - zero
+        out[ref["via_index"]] = float(np.abs(np.array(ref["corot_via"]) - fine).max() / np.abs(fine).max())
+    return out
+
+
+def test_corotational_2x2_at_the_random_via_drives_moves_more_than_the_fine_rods_within_6_percent():
+    """README: 4.7% at random drive 2 and 5.7% at random drive 5, the corotational model moving
+    the more at every node, as the fine rods do when refined (ds 0.1 mm is 7-12% stiff on the
+    beam in the stiffening range)."""
+    errs = _via_errors()
+    assert sorted(errs) == [2, 5] and max(errs.values()) < 0.06
+    for ref in _paths_data():
+        zero = np.array(ref["direct"]["node_z_mm"]) - np.array(ref["fine_direct_dz_mm"])
+        fine, corot = np.array(ref["via"]["node_z_mm"]) - zero, np.array(ref["corot_via"])
+        assert np.all(np.abs(corot) > np.abs(fine))
+
+
+@pytest.mark.xfail(strict=True, reason="known gap: at random drive 5 of the load-path checks the corotational "
+                                       "2x2 is 5.7% from the fine rods (README, The 2x2 mesh)")
+def test_corotational_2x2_within_5_percent_of_the_fine_rods_at_the_random_via_drives():
+    assert max(_via_errors().values()) <= 0.05
 
 
 def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
