@@ -89,6 +89,9 @@ def test_lumped_masses_hold_the_sample_mass_and_give_the_fine_mesh_first_frequen
     clamped = sum(float(m) for m in red.pieces.end_mass_mg[red.dof[:, 0] < 0, 0]) + sum(
         float(m) for m in red.pieces.end_mass_mg[red.dof[:, 6] < 0, 1])  # the halves at the clamps
     assert m.sum() / 3 + clamped == pytest.approx(line_mass_mg_per_mm(s) * arc, rel=1e-9)
+    heavy = lumped_mass_mg(corot_solver.build_corot(s, FieldSpec(), gravity=False,
+                                                    point_masses=(("row3.0", 0.4, 0.3),)))
+    assert heavy.sum() / 3 - m.sum() / 3 == pytest.approx(0.3, rel=1e-9)  # an added mass (mg) moves too
     zero = np.zeros(len(s.beams))
     asm = corot_solver.Assembler(red, corot_solver.element_loads(red, zero))
     _, _, k0 = asm.terms(np.zeros(red.n_dof))
