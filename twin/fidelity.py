@@ -212,6 +212,37 @@ def corot_paths(spec: PathSpec, piece_mm: float = corot_solver.PIECE_MM) -> dict
     return {k: np.asarray(v[nodes] - q0[nodes]) for k, v in ends.items()}
 
 
+def corot_step_ends(spec: PathSpec, zetas: tuple[float, ...] = (0.3, 0.1), duration_ms: float = 300.0,
+                    dt_ms: float = 0.25, piece_mm: float = corot_solver.PIECE_MM) -> list[dict[str, Any]]:
+    """Where the corotational model's *damped time response* to a sudden step to the target
+    comes to rest (``twin.dynamics_corot``), from the 0 V state (``direct``) and from the via
+    drive's state (``via_step``), for each damping ratio: node heights (mm, from the 0 V state)
+    after ``duration_ms``, and how far they moved over its last 10 ms (mm)."""
+    from twin.dynamics import Damping, rayleigh
+    from twin.dynamics_corot import first_frequency_hz, integrate, lumped_mass_mg
+
+    s = get_sample(spec.sample)
+    red, solve = _model(s, True, None, piece_mm)
+    _, i_via, i_target, _ = spec.currents()
+    nodes = red.node_dof[:, 2]
+    zero = np.zeros(len(s.beams))
+    q_rest = solve(red, zero).q
+    mass = lumped_mass_mg(red)
+    n_steps, last = round(duration_ms / dt_ms), round(10.0 / dt_ms)
+    out = []
+    for path, i_from in (("direct", zero), ("via_step", i_via)):
+        q0 = q_rest if path == "direct" else solve(red, i_from, q_rest).q
+        asm = corot_solver.Assembler(red, corot_solver.element_loads(red, i_from))
+        _, _, k0 = asm.terms(q0)
+        w1 = 2 * np.pi * first_frequency_hz(asm, k0, mass) * 1e-3
+        for zeta in zetas:
+            alpha, beta = rayleigh(Damping(zeta=zeta), w1)
+            dz, _, _ = integrate(red, i_target, q0, mass, alpha, beta, dt_ms, n_steps, 1e-7)
+            out.append({"path": path, "zeta": zeta, "end_mm": (dz[-1] + q0[nodes] - q_rest[nodes]).tolist(),
+                        "last_10ms_mm": float(np.abs(dz[-1] - dz[-1 - last]).max())})
+    return out
+
+
 def node_compliance(sample_name: str, volts: list[float], via_volts: list[float] | None = None) -> dict[str, Any]:
     """How firmly the corotational model's equilibrium holds its nodes: under ``volts`` (settled
     from the 0 V state, or via ``via_volts``), each node's height change per unit vertical force
@@ -278,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
                 {"target_volts": ref["target_volts"], "via_index": ref["via_index"], "ramp_steps": ref["ramp_steps"],
                  **{k: {"fine_mm": ref[f"fine_{k}_dz_mm"], "corot_mm": v.tolist()}
                     for k, v in corot_paths(spec, args.piece_mm).items() if f"fine_{k}_dz_mm" in ref}})
+        out["corot_step_ends_2x2_slack"] = corot_step_ends(PathSpec(), piece_mm=args.piece_mm)
         out["corot_compliance_2x2_taut"] = node_compliance(mesh["sample"], vs[1])
         out["corot_compliance_2x2_slack"] = node_compliance(mesh["sample"], list(SLACK_DRIVE_2X2))
         four = random_drive(np.random.default_rng(5), build_network(get_sample("4x4")).current_matrix)
@@ -312,6 +344,10 @@ def main(argv: list[str] | None = None) -> int:
             if k in check and (k != "via_ramp" or check["ramp_steps"] > 1):
                 fine, corot = np.round(check[k]["fine_mm"], 3), np.round(check[k]["corot_mm"], 3)
                 print(f"  {k.replace('_', ' ')}: fine {fine}  corot {corot}")
+    for end in out.get("corot_step_ends_2x2_slack", []):
+        print(f"corot 2x2 damped step response to {list(SLACK_DRIVE_2X2)} ({end['path'].replace('_', ' ')}, zeta "
+              f"{end['zeta']}): comes to rest at {np.round(end['end_mm'], 3)} (moved {end['last_10ms_mm']:.1e} mm "
+              f"in its last 10 ms)")
     for key, label in (("corot_compliance_2x2_taut", f"2x2 at {vs[1]}"),
                        ("corot_compliance_2x2_slack", f"2x2 at {list(SLACK_DRIVE_2X2)}")):
         if key in out:
