@@ -8,7 +8,9 @@ Prints the figures the README quotes in "Where they disagree" and "Linearity":
   ``tests/data/fine_reference_2x2.json``;
 - linearity: C by least squares on 60 random drives within the limits, max and RMS error of
   u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2;
-- the corotational 2x2's stiffening: its largest node height with the W and N ports at 4 s V.
+- the corotational 2x2's stiffening: its largest node height with the W and N ports at 4 s V;
+- the corotational model along the load paths of the fine path checks, its path spreads, its
+  node compliances, and where its damped step responses to the slack 2x2 drive come to rest.
 
 ``--chord-eps`` / ``--chord-post-ratio`` select the chord law (default: exact; the softening law
 of the README is ``--chord-eps 0.0027 --chord-post-ratio 0.001``). The same beam and mesh cases
