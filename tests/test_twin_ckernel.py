@@ -89,3 +89,19 @@ def test_corotational_kernels_equal_the_jax_reference():
         for a, b in zip(got, want, strict=True):
             assert a.shape == b.shape, name
             assert np.abs(a - b).max() <= 1e-12 * max(np.abs(b).max(), 1e-12), name
+
+
+@pytest.mark.skipif(not HAVE_CC, reason="no C compiler on the PATH: the JAX functions are used")
+def test_kernels_give_the_same_bits_at_every_vector_width(tmp_path, monkeypatch):
+    """Contraction is off, so 2 lanes (SSE2, the width without AVX2) and 4 (AVX2) round alike."""
+    monkeypatch.setenv("METATWIN_CACHE", str(tmp_path))
+    rng = np.random.default_rng(1)
+    p = {"t": rng.normal(size=(2, 3, 3))}
+    xs, ts = rng.normal(size=(9, 8)), rng.normal(size=(9, 2 * 3 * 3))
+    outs = []
+    for width in (2, 4):
+        monkeypatch.setattr(ckernel, "WIDTH", width)
+        k = ckernel.compile_piecewise("small", _small, (np.zeros(8), p), "test")
+        assert k is not None
+        outs.append(k(xs, ts))
+    assert outs[0].shape == outs[1].shape and np.array_equal(outs[0], outs[1])

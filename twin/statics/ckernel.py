@@ -7,7 +7,8 @@ scalars (every array element one node of an expression graph, hash-consed so tha
 subexpressions are one node, constants folded so that the zeros and ones of forward-mode
 derivatives prune themselves away), and writes the graph as one C function of vector
 statements (GCC's vector extension, which clang reads too): each computes one scalar of the
-graph for WIDTH pieces at once, one piece a lane, and OpenMP loops over the blocks of pieces. A
+graph for WIDTH pieces at once (4 with AVX2, else 2), one piece a lane, and OpenMP loops over
+the blocks of pieces; the lanes round as scalar code would, so the width changes no bit. A
 C compiler turns it into code several times faster than XLA's here (``METATWIN_KERNEL=jax
 metatwin bench twin`` against ``metatwin bench twin``). The C is generated
 from the JAX reference each time the reference changes (the cache key hashes the source), so
@@ -22,6 +23,7 @@ None and the caller uses JAX. The compiled library lives in ``~/.cache/metatwin/
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import math
 import os
@@ -329,16 +331,28 @@ class _Evaluator:
 # C source
 
 
+@functools.cache
+def _isa_flags() -> tuple[str, ...]:
+    """``-mavx2`` where this CPU has AVX2 (Linux x86-64), else nothing."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line.split() for line in f if line.startswith("flags")), [])
+    except OSError:
+        return ()
+    return ("-mavx2",) if "avx2" in flags else ()
+
+
 #: pieces one call of the generated function computes, one per lane of GCC's vector extension
 #: (``vector_size``): every scalar statement becomes one vector statement, so the lanes run the
 #: same operations in the same order as scalar code would, and with contraction off
 #: (``-ffp-contract=off``: no fused multiply-adds) the answers do not depend on the width or the
-#: instruction set (4 doubles: one AVX register; without AVX the compiler splits it in two)
-WIDTH = 4
+#: instruction set. 4 doubles (one 256-bit register) with AVX2; else 2 (SSE2's 128 bits, which
+#: every x86-64 has: 4 lanes split into pairs took 125 s to compile against 38 s with AVX2)
+WIDTH = 4 if _isa_flags() else 2
 
 
-def _c_source(graph: _Graph, outputs: list[_Node], name: str, n_in: Sequence[int]) -> str:
-    """One C function of the graph on WIDTH pieces at once (inputs: one vector per value of the
+def _c_source(graph: _Graph, outputs: list[_Node], name: str, n_in: Sequence[int], width: int) -> str:
+    """One C function of the graph on ``width`` pieces at once (inputs: one vector per value of the
     argument groups, ``n_in`` values each; outputs ``y``) and the loop over blocks of pieces."""
     seen: set[int] = set()
     stack = list(outputs)
@@ -383,7 +397,7 @@ def _c_source(graph: _Graph, outputs: list[_Node], name: str, n_in: Sequence[int
             e = f"v{n.op}({', '.join(ref(x, True) for x in n.args)})"
         lines.append(f"  const V t{n.id} = {e};")
     lines += [f"  yb[{j}] = {ref(n, True)};" for j, n in enumerate(outputs)]
-    w, n_all, n_out = WIDTH, sum(n_in), len(outputs)
+    w, n_all, n_out = width, sum(n_in), len(outputs)
     lanes = f"for (int l = 0; l < {w}; ++l)"
     math1 = "".join(f"static inline V v{f}(V a) {{ V r; {lanes} r[l] = {f}(a[l]); return r; }}\n"
                     for f in ("sqrt", "sin", "cos"))
@@ -462,15 +476,6 @@ GENERATOR_VERSION = 2
 FLAGS = ("-O2", "-fPIC", "-shared", "-ffp-contract=off")
 
 
-def _isa_flags() -> tuple[str, ...]:
-    """``-mavx2`` where this CPU has AVX2 (Linux x86-64: one 256-bit register holds a block's
-    WIDTH lanes), else nothing (the compiler splits the vectors into its widest registers)."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = next((line.split() for line in f if line.startswith("flags")), [])
-    except OSError:
-        return ()
-    return ("-mavx2",) if "avx2" in flags else ()
 
 
 def compile_piecewise(name: str, fn: Callable[..., Any], example: Sequence[Any], key_text: str) -> Kernel | None:
@@ -535,7 +540,7 @@ def _build(name: str, fn: Callable[..., Any], example: Sequence[Any], lib_path: 
     flat: list[_Node] = []
     for o in outs:
         flat.extend(evaluator.obj(o).ravel().tolist())
-    src = _c_source(graph, flat, name, n_in)
+    src = _c_source(graph, flat, name, n_in, WIDTH)
     os.makedirs(os.path.dirname(lib_path), exist_ok=True)
     with tempfile.TemporaryDirectory(dir=os.path.dirname(lib_path)) as tmp:
         c_path, so_path = os.path.join(tmp, f"{name}.c"), os.path.join(tmp, f"{name}.so")
