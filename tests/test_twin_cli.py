@@ -44,6 +44,7 @@ def test_settle_overrides_change_the_answer(capsys):
         (["settle", "--set", "pi.young_gpa=abc"], "pi.young_gpa"),
         (["settle", "--volts", ",".join(["4"] + ["0"] * 15) + ",", "--set", "au.width_um=60"], "mA limit"),
         (["network", "--volts", "x"], "--volts"),
+        (["settle", "--sample", "2x2-nonlinear", "--set", "perturbation.cut=row9.9"], "no beam named 'row9.9'"),
     ],
 )
 def test_bad_input_one_line_error_exit_2(args, needle):
@@ -88,3 +89,13 @@ def test_response_runs_on_the_twins_model_and_on_the_superelements_by_name(capsy
     assert main([*args, "--set", "sim.model=superelement"]) == 0
     sup = json.loads(capsys.readouterr().out)
     assert sup["model"] == "superelement" and sup["f1_hz"] > corot["f1_hz"]
+
+
+def test_set_cuts_beams_by_name(capsys):
+    """``--set perturbation.cut=a,b`` opens the named beams: no current flows in them."""
+    assert main(["network", "--sample", "2x2-nonlinear", "--volts", "2,2,0,0,0,0,0,0", "--json",
+                 "--set", "perturbation.cut=row0.1,col1.0"]) == 0
+    beams = {b["name"]: b for b in json.loads(capsys.readouterr().out)["beams"]}
+    assert beams["row0.1"]["open"] and beams["col1.0"]["open"] and not beams["row0.0"]["open"]
+    assert beams["row0.1"]["current_mA"] == 0.0 and beams["col1.0"]["current_mA"] == 0.0
+    assert max(abs(b["current_mA"]) for b in beams.values()) > 1.0

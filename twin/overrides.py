@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
@@ -40,9 +41,16 @@ def leaf_keys(obj: Any, prefix: str = "") -> list[str]:
     return keys
 
 
-def coerce(value: str | Any, like: Any, key: str, source: str) -> Any:
-    """Convert ``value`` to the type of ``like`` (bool, int, float, str, tuple of floats)."""
+def coerce(value: str | Any, like: Any, key: str, source: str, names: bool = False) -> Any:
+    """Convert ``value`` to the type of ``like`` (bool, int, float, str, tuple of floats; with
+    ``names``, a tuple of strings: comma-separated names, e.g. ``perturbation.cut=row1.2,col0.1``)."""
     raw: Any = value
+    if names:
+        parts = raw if isinstance(raw, list | tuple) else str(raw).split(",")
+        out_n = tuple(str(p).strip() for p in parts if str(p).strip())
+        if all(isinstance(p, str) for p in parts):
+            return out_n
+        raise ConfigError(f"{source}: key '{key}' got {value!r}, expected comma-separated names")
     try:
         if isinstance(like, bool):
             if isinstance(raw, bool):
@@ -93,6 +101,10 @@ def apply_overrides(obj: T, overrides: Mapping[str, Any], source: str = "--set")
 
 def _apply(obj: Any, overrides: dict[str, Any], prefix: str, source: str) -> Any:
     changes: dict[str, Any] = {}
+    try:
+        hints = typing.get_type_hints(type(obj))
+    except (NameError, TypeError):  # an annotation only a type checker can resolve
+        hints = {}
     for f in dataclasses.fields(obj):
         name = f"{prefix}{f.name}"
         value = getattr(obj, f.name)
@@ -101,7 +113,7 @@ def _apply(obj: Any, overrides: dict[str, Any], prefix: str, source: str) -> Any
             if sub:
                 changes[f.name] = _apply(value, sub, name + ".", source)
         elif name in overrides:
-            changes[f.name] = coerce(overrides[name], value, name, source)
+            changes[f.name] = coerce(overrides[name], value, name, source, names=hints.get(f.name) == tuple[str, ...])
     if not changes:
         return obj
     try:
