@@ -91,7 +91,7 @@ class _State:
 
 
 class _Stepper:
-    """Newmark average-acceleration steps of ``M q'' + F_d(q, q') + grad E(q) = 0`` for one set
+    """Newmark steps (``NEWMARK_GAMMA``) of ``M q'' + F_d(q, q') + grad E(q) = 0`` for one set
     of loads, with the damping force ``F_d = alpha M q' + beta sum_e J_e' K_e J_e q'_e``: drag on
     the translations and Kelvin-Voigt damping of every piece's *deformation rate* ``J_e q'_e``
     (``J_e`` its local deformation's Jacobian at the current state, ``K_e`` its stiffness). That
