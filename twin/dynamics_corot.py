@@ -5,7 +5,7 @@ whose stable stationary points the statics solve finds (``twin.statics.corot_sol
 damped response comes to rest on an equilibrium of the statics.
 
 - ``M``: every piece's mass lumped onto the translations of its two ends
-  (``Pieces.end_mass_mg``, centre of mass along the chord kept). It is invariant under rotation
+  (``Pieces.end_mass_mg``, each vertex's split by where it lies along the chord). It is invariant under rotation
   however large. The node rotations carry no inertia of their own: a piece that turns moves its
   two end masses, which carries its inertia about axes across its chord; its twist about the
   chord, whose inertia is that of the 0.16 mm ribbon width (m w^2 / 12, ~1% of m l^2 / 3 for a

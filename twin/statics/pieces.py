@@ -6,7 +6,7 @@ Euler-Bernoulli frame elements condensed exactly onto its two end points
 (``twin.statics.superelement.condensed_chain``); what the corotational energy (``twin.statics.corot``)
 needs of its fine vertices is precomputed here as small tensors: the load moments of the dead
 loads and the vector-area terms of the follower Lorentz load, and each piece's mass lumped onto
-its two ends (for the time response, ``twin.dynamics``).
+its two ends (for the time response, ``twin.dynamics_corot``).
 """
 
 from __future__ import annotations
@@ -81,8 +81,8 @@ class Pieces:
     per_ma: dict[str, F64] = field(repr=False)  # f_tot, f_p, f_t, b per mA of the piece's beam
     fixed: dict[str, F64] = field(repr=False)  # f_tot, f_p, f_t, b of gravity (b = 0)
     vertices: Vertices = field(repr=False)
-    #: (H, 2) each piece's mass (mg, point masses included) lumped onto its ends a and b, split
-    #: so that the centre of mass along the chord is kept
+    #: (H, 2) each piece's mass (mg, point masses included) lumped onto its ends a and b, each
+    #: vertex's split by where it lies along the chord (the total is kept exactly)
     end_mass_mg: F64 = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
 
     def data(self, beam_current_ma: F64) -> dict[str, F64]:
