@@ -40,16 +40,23 @@ def test_step_response_does_not_depend_on_the_time_step(four):
     assert np.abs(a.node_dz_mm - b.node_dz_mm[::2]).max() < 0.01 * amp
 
 
-def test_undamped_small_step_oscillates_at_the_first_eigenfrequency():
-    s = get_sample("1x8-beams")
-    red = build_reduced(s, FieldSpec(), gravity=False)
-    cur = np.array([1e-4 if b.name.startswith("row3") else 0.0 for b in s.beams])  # linear regime
-    r = step_response(red, np.zeros_like(cur), cur, duration_ms=200, dt_ms=0.1, damping=Damping(zeta=0.0))
+def _undamped_frequency_hz(red, duration_ms: float, dt_ms: float = 0.1) -> tuple[float, np.ndarray]:
+    """The 1x8 beams' row 3 stepped to 1e-4 mA (the linear regime) without damping: the frequency
+    (Hz) of node n3_0's oscillation from its upward zero crossings, and the beam currents."""
+    s = red.sample
+    cur = np.array([1e-4 if b.name.startswith("row3") else 0.0 for b in s.beams])
+    r = step_response(red, np.zeros_like(cur), cur, duration_ms=duration_ms, dt_ms=dt_ms, damping=Damping(zeta=0.0))
     k = s.node_names.index("n3_0")
     x = r.node_dz_mm[:, k] - r.final_dz_mm[k]
     up = np.flatnonzero((x[:-1] < 0) & (x[1:] >= 0))  # upward zero crossings, interpolated
-    t_up = r.t_ms[up] + 0.1 * (-x[up] / (x[up + 1] - x[up]))
-    peak = 1e3 / float(np.mean(np.diff(t_up)))  # Hz
+    assert len(up) >= 2
+    t_up = r.t_ms[up] + dt_ms * (-x[up] / (x[up + 1] - x[up]))
+    return 1e3 / float(np.mean(np.diff(t_up))), cur
+
+
+def test_undamped_small_step_oscillates_at_the_first_eigenfrequency():
+    red = build_reduced(get_sample("1x8-beams"), FieldSpec(), gravity=False)
+    peak, cur = _undamped_frequency_hz(red, 200)
     q = solve_static(red, cur).q
     _, _, k0 = Assembler(red, element_loads(red, cur)).terms(q)
     assert peak == pytest.approx(first_frequency_hz(red, k0), rel=0.03)
@@ -139,16 +146,8 @@ def test_corotational_undamped_small_step_oscillates_at_the_first_eigenfrequency
     from twin.dynamics_corot import lumped_mass_mg
     from twin.statics import corot_solver
 
-    s = get_sample("1x8-beams")
-    red = corot_solver.build_corot(s, FieldSpec(), gravity=False)
-    cur = np.array([1e-4 if b.name.startswith("row3") else 0.0 for b in s.beams])  # linear regime
-    r = step_response(red, np.zeros_like(cur), cur, duration_ms=100, dt_ms=0.1, damping=Damping(zeta=0.0))
-    k = s.node_names.index("n3_0")
-    x = r.node_dz_mm[:, k] - r.final_dz_mm[k]
-    up = np.flatnonzero((x[:-1] < 0) & (x[1:] >= 0))  # upward zero crossings, interpolated
-    t_up = r.t_ms[up] + 0.1 * (-x[up] / (x[up + 1] - x[up]))
-    peak = 1e3 / float(np.mean(np.diff(t_up)))  # Hz
+    red = corot_solver.build_corot(get_sample("1x8-beams"), FieldSpec(), gravity=False)
+    peak, cur = _undamped_frequency_hz(red, 100)
     asm = corot_solver.Assembler(red, corot_solver.element_loads(red, cur))
     _, _, k0 = asm.terms(corot_solver.solve_static(red, cur).q)
-    assert len(up) >= 2
     assert peak == pytest.approx(corot_f1(asm, k0, lumped_mass_mg(red)), rel=0.03)
