@@ -89,6 +89,8 @@ def test_response_runs_on_the_twins_model_and_on_the_superelements_by_name(capsy
     assert main([*args, "--set", "sim.model=superelement"]) == 0
     sup = json.loads(capsys.readouterr().out)
     assert sup["model"] == "superelement" and sup["f1_hz"] > corot["f1_hz"]
+    assert main(args[:-1]) == 0  # 10 ms is too short to settle: the text says why there is no settling time
+    assert "still moving: run longer" in capsys.readouterr().out
 
 
 def test_set_cuts_beams_by_name(capsys):

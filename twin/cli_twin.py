@@ -142,8 +142,23 @@ def _response(args: argparse.Namespace) -> int:
     }
     lines = [f"{sim.model} model: first mode {r.f1_hz:.1f} Hz, damping ratio {damping.zeta}",
              f"90% rise {r.rise90_ms:.1f} ms, within 5% after {r.settle5_ms:.1f} ms"]
+    if not math.isfinite(r.settle5_ms):
+        lines.append(_unsettled(r.t_ms, r.node_dz_mm, r.final_dz_mm))
     _emit(args, out, lines)
     return 0
+
+
+def _unsettled(t_ms: Any, dz_mm: Any, final_mm: Any) -> str:
+    """Why a response has no settling time: still moving at its end, or at rest elsewhere (in
+    another stable state than the quasi-static path's)."""
+    amp = float(np.abs(final_mm).max())
+    off = float(np.abs(dz_mm[-1] - final_mm).max())
+    tail = max(1, len(t_ms) // 10)
+    moved = float(np.abs(dz_mm[-1] - dz_mm[-1 - tail]).max())
+    why = ("still moving: run longer (--duration-ms)" if moved > 1e-3 * amp else
+           "at rest in another stable state than the quasi-static path's (README, Load-path dependence)")
+    return (f"after {t_ms[-1]:.1f} ms the nodes are up to {off:.3f} mm ({100 * off / amp:.1f}%) from the quasi-static "
+            f"equilibrium and moved {moved:.2g} mm in the last {t_ms[-1] - t_ms[-1 - tail]:.1f} ms: {why}")
 
 
 def _network(args: argparse.Namespace) -> int:
