@@ -101,3 +101,15 @@ def test_set_cuts_beams_by_name(capsys):
     assert beams["row0.1"]["open"] and beams["col1.0"]["open"] and not beams["row0.0"]["open"]
     assert beams["row0.1"]["current_mA"] == 0.0 and beams["col1.0"]["current_mA"] == 0.0
     assert max(abs(b["current_mA"]) for b in beams.values()) > 1.0
+
+
+def test_bench_twin_json_has_the_issues_keys(capsys):
+    """``metatwin bench twin --json`` (here one drive per size: a smoke test, not a timing)
+    prints the issue's medians and says which kernels ran."""
+    from twin import bench
+
+    assert bench.main(json_out=True, repeats=1) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("settle_warm_4x4_s", "settle_flat_4x4_s", "ratio_8x8_over_4x4"):
+        assert out[key] > 0, key
+    assert out["model"] == "corot" and out["kernel"] in ("c", "jax") and out["kernel_lanes"] in (0, 2, 4)

@@ -76,6 +76,7 @@ def _rest_times(name: str, repeats: int, seed: int = 1) -> float:
 def main(json_out: bool = False, repeats: int = 15) -> int:
     """Medians of the default (corotational) model's settle times under the issue's names, and
     the superelement model's under ``..._superelement`` (4x4: ``repeats`` drives, 8x8: a third)."""
+    from twin.statics import ckernel
     from twin.statics.corot import kernel_kind
 
     rng = np.random.default_rng(0)
@@ -86,6 +87,7 @@ def main(json_out: bool = False, repeats: int = 15) -> int:
     out: dict[str, Any] = {
         "model": "corot",
         "kernel": kernel_kind(),
+        "kernel_lanes": ckernel.WIDTH if kernel_kind() == "c" else 0,  # pieces a vector statement computes
         "settle_warm_4x4_s": w4,
         "settle_flat_4x4_s": f4,
         "settle_warm_8x8_s": w8,
