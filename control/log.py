@@ -171,3 +171,36 @@ class RunLog:
     def close(self) -> None:
         self.rec.flush()
         self.rec.disconnect()
+
+
+def log_response(path: str | Path, sample: Sample, t_ms: NDArray[np.float64], dz_mm: NDArray[np.float64],
+                 final_mm: NDArray[np.float64], summary: Sequence[str]) -> None:
+    """The recording of one time response (``metatwin response --out``), on the timeline ``time``
+    (the response's own time)::
+
+        response/shape/nodes          Points3D of the nodes (x, y in the sample frame, z = height
+                                      from the starting state, mm) at every sample
+        response/shape/final          Points3D of the quasi-static equilibrium (static)
+        response/node_dz/<node>       Scalars: each node's height (mm)
+        events                        TextLog: the summary (static)
+    """
+    rec = rr.RecordingStream("metatwin", recording_id=None)
+    rec.save(Path(path), default_blueprint=rrb.Blueprint(rrb.Horizontal(
+        rrb.Spatial3DView(origin="/response/shape", name="nodes (mm)"),
+        rrb.TimeSeriesView(origin="/response/node_dz", name="node heights (mm)"),
+        rrb.TextLogView(origin="/events", name="summary"),
+        column_shares=[1.2, 1.4, 0.8]), collapse_panels=False))
+    rec.send_recording_name("metatwin response")
+    xy = sample.node_xy_mm
+    t_s = np.asarray(t_ms, dtype=float) * 1e-3
+    rec.log("response/shape/final", rr.Points3D(np.column_stack([xy, final_mm]), colors=[60, 200, 60], radii=0.25),
+            static=True)
+    rec.log("events", rr.TextLog("\n".join(summary)), static=True)
+    for j, name in enumerate(sample.node_names):
+        rec.send_columns(f"response/node_dz/{name}", indexes=[rr.TimeColumn("time", duration=t_s)],
+                         columns=rr.Scalars.columns(scalars=np.asarray(dz_mm[:, j], dtype=float)))
+    for k, t in enumerate(t_s):
+        rec.set_time("time", duration=float(t))
+        rec.log("response/shape/nodes", rr.Points3D(np.column_stack([xy, dz_mm[k]]), colors=[220, 120, 30], radii=0.2))
+    rec.flush()
+    rec.disconnect()

@@ -1,14 +1,14 @@
 """Reading a run's recording back (rerun-sdk 0.41 ``rerun.chunk.RrdReader``), e.g. to check a run.
 
 ``read_rrd(path)`` returns every logged row of the recording store as :class:`Row` values
-(entity path, ``evaluation`` index or None for static/untimed rows, and the data components as
+(entity path, ``evaluation`` index or None for static/untimed rows, every index by name, and the data components as
 Python values, e.g. ``"Scalars:scalars"``, ``"TextLog:text"``, ``"Points3D:positions"``,
 ``"EncodedImage:media_type"``). ``has_blueprint(path)`` says whether a blueprint is embedded.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +21,9 @@ class Row:
     evaluation: int | None
     static: bool
     data: dict[str, Any]
+    #: every index (timeline) of the row by name, as an integer: a sequence number, or ns for a
+    #: time (e.g. ``time`` of a ``metatwin response`` recording, ``log_time``)
+    times: dict[str, Any] = field(default_factory=dict)
 
 
 def _reader(path: str | Path) -> Any:
@@ -38,16 +41,21 @@ def _reader(path: str | Path) -> Any:
 
 def read_rrd(path: str | Path) -> list[Row]:
     """Every row of the first recording store in ``path``, in chunk order."""
+    import pyarrow as pa  # (rerun-sdk's own dependency: its chunks are Arrow record batches)
+
     rows: list[Row] = []
     for chunk in _reader(path).stream().to_chunks():
         batch = chunk.to_record_batch()
         data_cols = [f.name for f in batch.schema
                      if f.metadata and f.metadata.get(b"rerun:kind") == b"data"]
-        index = batch.column("evaluation").to_pylist() if "evaluation" in batch.schema.names else None
+        index_cols = {f.name: batch.column(f.name).cast(pa.int64()).to_pylist() for f in batch.schema
+                      if f.metadata and f.metadata.get(b"rerun:kind") == b"index"}
+        index = index_cols.get("evaluation")
         columns = {name: batch.column(name).to_pylist() for name in data_cols}
         for i in range(batch.num_rows):
             values = {name: col[i] for name, col in columns.items() if col[i] is not None}
-            rows.append(Row(chunk.entity_path, None if index is None else index[i], chunk.is_static, values))
+            times = {name: col[i] for name, col in index_cols.items() if col[i] is not None}
+            rows.append(Row(chunk.entity_path, None if index is None else index[i], chunk.is_static, values, times))
     return rows
 
 

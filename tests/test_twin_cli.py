@@ -113,3 +113,28 @@ def test_bench_twin_json_has_the_issues_keys(capsys):
     for key in ("settle_warm_4x4_s", "settle_flat_4x4_s", "ratio_8x8_over_4x4"):
         assert out[key] > 0, key
     assert out["model"] == "corot" and out["kernel"] in ("c", "jax") and out["kernel_lanes"] in (0, 2, 4)
+
+
+def test_response_out_writes_its_json_and_a_rerun_recording_that_reads_back(tmp_path, capsys):
+    """``metatwin response --out DIR``: DIR/response.json (the --json output) and DIR/response.rrd
+    with every node's height at every sample on the ``time`` timeline, the moving nodes and the
+    quasi-static equilibrium, and the summary."""
+    from control.rrd import has_blueprint, read_rrd
+
+    out_dir = tmp_path / "resp"
+    assert main(["response", "--sample", "2x2-nonlinear", "--volts", "2,2,0,0,0,0,0,0", "--duration-ms", "5",
+                 "--dt-ms", "0.5", "--out", str(out_dir)]) == 0
+    assert f"recording: {out_dir / 'response.rrd'}" in capsys.readouterr().out
+    saved = json.loads((out_dir / "response.json").read_text())
+    assert saved["rrd"] == str(out_dir / "response.rrd") and len(saved["t_ms"]) == 11
+    rows = read_rrd(out_dir / "response.rrd")
+    assert has_blueprint(out_dir / "response.rrd")
+    n00 = sorted((r.times["time"], r.data["Scalars:scalars"][0]) for r in rows
+                 if r.entity == "/response/node_dz/n0_0")
+    assert [t for t, _ in n00] == [round(t * 1e6) for t in saved["t_ms"]]  # ns
+    assert [v for _, v in n00] == pytest.approx([z[0] for z in saved["node_dz_mm"]], abs=1e-6)
+    nodes = [r for r in rows if r.entity == "/response/shape/nodes"]
+    assert len(nodes) == 11 and len(nodes[-1].data["Points3D:positions"]) == 4
+    final = [r for r in rows if r.entity == "/response/shape/final"]
+    assert final and final[0].static
+    assert any(r.entity == "/events" and "corot model" in r.data["TextLog:text"][0] for r in rows)

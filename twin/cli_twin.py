@@ -29,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration-ms", type=float, default=150.0)
     p.add_argument("--dt-ms", type=float, default=0.25)
     p.add_argument("--zeta", type=float, default=None, help="damping ratio at the first mode (default 0.3)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="also write DIR/response.json and the rerun recording DIR/response.rrd")
     p.set_defaults(func=_response)
     p = sub.add_parser("network", help="resistor network: node potentials and beam currents")
     _common(p)
@@ -144,6 +146,16 @@ def _response(args: argparse.Namespace) -> int:
              f"90% rise {r.rise90_ms:.1f} ms, within 5% after {r.settle5_ms:.1f} ms"]
     if not math.isfinite(r.settle5_ms):
         lines.append(_unsettled(r.t_ms, r.node_dz_mm, r.final_dz_mm))
+    if args.out:
+        from control.log import log_response
+
+        folder = Path(args.out)
+        folder.mkdir(parents=True, exist_ok=True)
+        log_response(folder / "response.rrd", cfg.sample, r.t_ms, r.node_dz_mm, r.final_dz_mm,
+                     [f"{cfg.sample.name}: {before.tolist()} V -> {volts.tolist()} V", *lines])
+        out["rrd"] = str(folder / "response.rrd")
+        (folder / "response.json").write_text(json.dumps(out, indent=1))
+        lines.append(f"recording: {out['rrd']}")
     _emit(args, out, lines)
     return 0
 
