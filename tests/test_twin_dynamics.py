@@ -93,8 +93,8 @@ def test_lumped_masses_hold_the_sample_mass_and_give_the_fine_mesh_first_frequen
     m = lumped_mass_mg(red)
     arc = sum(float(np.linalg.norm(np.diff(segment_points(s, b, 0.05), axis=0), axis=1).sum())
               for b in range(len(s.beams)))
-    clamped = sum(float(m) for m in red.pieces.end_mass_mg[red.dof[:, 0] < 0, 0]) + sum(
-        float(m) for m in red.pieces.end_mass_mg[red.dof[:, 6] < 0, 1])  # the halves at the clamps
+    ends = red.pieces.end_mass_mg  # (the halves at the clamps carry no dof)
+    clamped = float(ends[red.dof[:, 0] < 0, 0].sum() + ends[red.dof[:, 6] < 0, 1].sum())
     assert m.sum() / 3 + clamped == pytest.approx(line_mass_mg_per_mm(s) * arc, rel=1e-9)
     heavy = lumped_mass_mg(corot_solver.build_corot(s, FieldSpec(), gravity=False,
                                                     point_masses=(("row3.0", 0.4, 0.3),)))
