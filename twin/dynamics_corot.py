@@ -50,14 +50,13 @@ MAX_SPLIT = 256
 #: the 4x4's step response); the resolved modes gain a damping ratio of about
 #: (gamma - 1/2) w dt / 2, 8e-4 at the 4x4's first mode and dt = 0.25 ms, against zeta = 0.3
 NEWMARK_GAMMA = 0.55
+NEWMARK_BETA = (NEWMARK_GAMMA + 0.5) ** 2 / 4
 
 
 def lumped_mass_mg(red: CorotModel) -> F64:
     """The diagonal of the lumped mass matrix (n_dof,): each piece's end masses on its end
     translations (mg); rotations carry none."""
     m = red.pieces.end_mass_mg
-    if m.shape != (len(red.dof), 2):
-        raise ValueError("the corotational model has no end masses (pieces built without them)")
     per = np.zeros(red.dof.shape)
     per[:, 0:3], per[:, 6:9] = m[:, :1], m[:, 1:]
     ok = red.dof >= 0
@@ -111,14 +110,12 @@ class _Stepper:
         self.diag = np.zeros(asm.pattern.nnz)
         self.diag[asm.pattern.diagonal] = mass
         self.iterations = 0
-        self.gamma, self.newmark_beta = NEWMARK_GAMMA, (NEWMARK_GAMMA + 0.5) ** 2 / 4
 
     def step(self, s: _State, h: float) -> _State | None:
         asm, pat = self.asm, self.asm.pattern
         k = asm.data["k"]
-        red = asm.red
-        ok = red.dof >= 0
-        gamma, bet = self.gamma, self.newmark_beta
+        dof, ok = asm.red.dof, asm._ok
+        gamma, bet = NEWMARK_GAMMA, NEWMARK_BETA
         c_m, c_d = 1.0 / (bet * h**2), gamma / (bet * h)
         base = s.q + h * s.v + (0.5 - bet) * h**2 * s.a  # x - base = bet h^2 acc
         x = s.q + h * s.v + 0.5 * h**2 * s.a  # constant-acceleration predictor
@@ -132,11 +129,10 @@ class _Stepper:
             rate = np.einsum("hij,hj->hi", kj, asm.gather(vel))  # K_e J_e q'_e
             f_damp = np.einsum("hji,hj->hi", jac, rate)
             r = self.mass * (acc + self.alpha * vel) + grad + self.beta * np.bincount(
-                red.dof[ok], weights=f_damp[ok], minlength=red.n_dof)
+                dof[ok], weights=f_damp[ok], minlength=len(grad))
             d_tan = np.swapaxes(jac, 1, 2) @ kj  # J' K J
-            values = (c_m + c_d * self.alpha) * self.diag + hmat.data + c_d * self.beta * pat.matrix(
-                d_tan[asm._okm]).data
-            lu = asm.factor(sp.csc_matrix((values, pat.indices, pat.indptr), shape=hmat.shape))
+            values = (c_m + c_d * self.alpha) * self.diag + hmat.data + c_d * self.beta * pat.values(d_tan[asm._okm])
+            lu = asm.factor(pat.csc(values))
             self.iterations += 1
             if lu is None:
                 return None
@@ -185,6 +181,21 @@ def integrate(red: CorotModel, current_to_ma: F64, q0: F64, mass: F64, alpha: fl
     return out, stepper.iterations, most
 
 
+def damped_step(red: CorotModel, q0: F64, current_from_ma: F64, current_to_ma: F64, damping: Damping,
+                dt_ms: float, n_steps: int, tol_mm: float = 1e-7) -> tuple[F64, float]:
+    """Node heights (n_steps + 1, K) relative to ``q0`` (the equilibrium under
+    ``current_from_ma``, at rest) every ``dt_ms`` after the currents step to ``current_to_ma``,
+    with Rayleigh coefficients set by ``damping`` at the first mode of the starting state; and
+    that first frequency (Hz, with the lumped mass)."""
+    asm0 = Assembler(red, element_loads(red, np.asarray(current_from_ma, dtype=float)))
+    _, _, k0 = asm0.terms(q0)
+    mass = lumped_mass_mg(red)
+    f1 = first_frequency_hz(asm0, k0, mass)
+    alpha, beta = rayleigh(damping, 2 * np.pi * f1 * 1e-3)
+    out, _, _ = integrate(red, np.asarray(current_to_ma, dtype=float), q0, mass, alpha, beta, dt_ms, n_steps, tol_mm)
+    return out, f1
+
+
 def corot_step_response(red: CorotModel, current_from_ma: F64, current_to_ma: F64, duration_ms: float,
                         dt_ms: float, damping: Damping, tol_mm: float = 1e-7) -> Response:
     """Response of the corotational model to a step of beam currents (mA) from its equilibrium
@@ -197,16 +208,10 @@ def corot_step_response(red: CorotModel, current_from_ma: F64, current_to_ma: F6
     drives) and the sudden step ends in another one: then the last samples stay off
     ``final_dz_mm`` and ``settle5_ms`` is inf. The first frequency is the starting state's,
     with the lumped mass."""
-    i_from = np.asarray(current_from_ma, dtype=float)
+    i_from, i_to = np.asarray(current_from_ma, dtype=float), np.asarray(current_to_ma, dtype=float)
     q0 = corot_solver.solve_static(red, i_from, tol_mm=tol_mm).q
-    asm0 = Assembler(red, element_loads(red, i_from))
-    _, _, k0 = asm0.terms(q0)
-    mass = lumped_mass_mg(red)
-    f1 = first_frequency_hz(asm0, k0, mass)
-    alpha, beta = rayleigh(damping, 2 * np.pi * f1 * 1e-3)
     n_steps = round(duration_ms / dt_ms)
-    i_to = np.asarray(current_to_ma, dtype=float)
-    out, _, _ = integrate(red, i_to, q0, mass, alpha, beta, dt_ms, n_steps, tol_mm)
+    out, f1 = damped_step(red, q0, i_from, i_to, damping, dt_ms, n_steps, tol_mm)
     nodes = red.node_dof[:, 2]
     q_end = corot_solver.solve_static(red, i_to, q0, tol_mm=tol_mm).q
     t = np.arange(n_steps + 1, dtype=np.float64) * dt_ms

@@ -220,8 +220,8 @@ def corot_step_ends(spec: PathSpec, zetas: tuple[float, ...] = (0.3, 0.1), durat
     comes to rest (``twin.dynamics_corot``), from the 0 V state (``direct``) and from the via
     drive's state (``via_step``), for each damping ratio: node heights (mm, from the 0 V state)
     after ``duration_ms``, and how far they moved over its last 10 ms (mm)."""
-    from twin.dynamics import Damping, rayleigh
-    from twin.dynamics_corot import first_frequency_hz, integrate, lumped_mass_mg
+    from twin.dynamics import Damping
+    from twin.dynamics_corot import damped_step
 
     s = get_sample(spec.sample)
     red, solve = _model(s, True, None, piece_mm)
@@ -229,17 +229,12 @@ def corot_step_ends(spec: PathSpec, zetas: tuple[float, ...] = (0.3, 0.1), durat
     nodes = red.node_dof[:, 2]
     zero = np.zeros(len(s.beams))
     q_rest = solve(red, zero).q
-    mass = lumped_mass_mg(red)
     n_steps, last = round(duration_ms / dt_ms), round(10.0 / dt_ms)
     out = []
     for path, i_from in (("direct", zero), ("via_step", i_via)):
         q0 = q_rest if path == "direct" else solve(red, i_from, q_rest).q
-        asm = corot_solver.Assembler(red, corot_solver.element_loads(red, i_from))
-        _, _, k0 = asm.terms(q0)
-        w1 = 2 * np.pi * first_frequency_hz(asm, k0, mass) * 1e-3
         for zeta in zetas:
-            alpha, beta = rayleigh(Damping(zeta=zeta), w1)
-            dz, _, _ = integrate(red, i_target, q0, mass, alpha, beta, dt_ms, n_steps, 1e-7)
+            dz, _ = damped_step(red, q0, i_from, i_target, Damping(zeta=zeta), dt_ms, n_steps)
             out.append({"path": path, "zeta": zeta, "end_mm": (dz[-1] + q0[nodes] - q_rest[nodes]).tolist(),
                         "last_10ms_mm": float(np.abs(dz[-1] - dz[-1 - last]).max())})
     return out

@@ -48,9 +48,16 @@ class Pattern:
         self.upper_indices = self.indices[self.upper_entries]
         self.upper_indptr = np.searchsorted(cols_u[self.upper_entries], np.arange(n + 1)).astype(np.int32)
 
+    def values(self, entries: F64) -> F64:
+        """The assembled matrix's CSC data (nnz,) of the entries' values (in the order of ``rows, cols``)."""
+        return np.bincount(self.position, weights=entries, minlength=self.nnz).astype(np.float64, copy=False)
+
     def matrix(self, values: F64) -> sp.csc_matrix:
         """The assembled matrix of the entries' ``values`` (in the order of ``rows, cols``)."""
-        data = np.bincount(self.position, weights=values, minlength=self.nnz)
+        return self.csc(self.values(values))
+
+    def csc(self, data: F64) -> sp.csc_matrix:
+        """The matrix of CSC ``data`` (nnz,) on this pattern."""
         return sp.csc_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
     def upper(self, mat: sp.csc_matrix) -> sp.csc_matrix:

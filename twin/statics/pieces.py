@@ -83,7 +83,7 @@ class Pieces:
     vertices: Vertices = field(repr=False)
     #: (H, 2) each piece's mass (mg, point masses included) lumped onto its ends a and b, each
     #: vertex's split by where it lies along the chord (the total is kept exactly)
-    end_mass_mg: F64 = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+    end_mass_mg: F64 = field(repr=False)
 
     def data(self, beam_current_ma: F64) -> dict[str, F64]:
         """The energy's per-piece arrays under the given beam currents (mA, ``sample.beams`` order)."""
