@@ -73,6 +73,27 @@ def _rest_times(name: str, repeats: int, seed: int = 1) -> float:
     return statistics.median(times)
 
 
+def _mixed_kernel_ms(name: str, repeats: int = 30) -> float:
+    """Median time (ms) of one evaluation of every piece's mixed terms (``corot.mixed_terms``:
+    the compiled kernel, or JAX) at a settled random drive of ``name``."""
+    from twin.fidelity import random_drive
+    from twin.statics import corot, corot_solver
+
+    sample = get_sample(name)
+    red = corot_solver.build_corot(sample, FieldSpec())
+    i = build_network(sample).current_matrix @ random_drive(np.random.default_rng(0),
+                                                            build_network(sample).current_matrix)
+    asm = corot_solver.Assembler(red, corot_solver.element_loads(red, i))
+    qe = asm.gather(corot_solver.solve_static(red, i).q)
+    sig = np.einsum("hij,hj->hi", asm.data["k"], corot.frames(qe, asm.data["chord"])[1])
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        corot.mixed_terms(qe, sig, asm.data)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
 def main(json_out: bool = False, repeats: int = 15) -> int:
     """Medians of the default (corotational) model's settle times under the issue's names, and
     the superelement model's under ``..._superelement`` (4x4: ``repeats`` drives, 8x8: a third)."""
@@ -88,6 +109,7 @@ def main(json_out: bool = False, repeats: int = 15) -> int:
         "model": "corot",
         "kernel": kernel_kind(),
         "kernel_lanes": ckernel.WIDTH if kernel_kind() == "c" else 0,  # pieces a vector statement computes
+        "kernel_mixed_4x4_ms": _mixed_kernel_ms("4x4"),
         "settle_warm_4x4_s": w4,
         "settle_flat_4x4_s": f4,
         "settle_warm_8x8_s": w8,

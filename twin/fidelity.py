@@ -10,7 +10,8 @@ Prints the figures the README quotes in "Where they disagree" and "Linearity":
   u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2;
 - the corotational 2x2's stiffening: its largest node height with the W and N ports at 4 s V;
 - the corotational model along the load paths of the fine path checks, its path spreads, its
-  node compliances, and where its damped step responses to the slack 2x2 drive come to rest.
+  node compliances, where its damped step responses to the slack 2x2 drive come to rest, and the
+  first modes of the flat samples against the linear frame mesh.
 
 ``--chord-eps`` / ``--chord-post-ratio`` select the chord law (default: exact; the softening law
 of the README is ``--chord-eps 0.0027 --chord-post-ratio 0.001``). The same beam and mesh cases
@@ -240,6 +241,28 @@ def corot_step_ends(spec: PathSpec, zetas: tuple[float, ...] = (0.3, 0.1), durat
     return out
 
 
+def first_modes(sample_name: str) -> dict[str, float]:
+    """First natural frequencies (Hz) of the flat, unloaded sample without gravity: the fine
+    linear frame mesh with its own vertex masses at ds 0.1 and 0.05 mm (the reference), the
+    corotational model with its lumped masses, the superelements with their Guyan mass."""
+    from twin.dynamics import first_frequency_hz as superelement_f1
+    from twin.dynamics_corot import first_frequency_hz as corot_f1
+    from twin.dynamics_corot import lumped_mass_mg
+    from twin.statics.linear_mesh import linear_first_frequency_hz
+    from twin.statics.solver import Assembler, element_loads
+
+    s = get_sample(sample_name)
+    zero = np.zeros(len(s.beams))
+    red = corot_solver.build_corot(s, FieldSpec(), gravity=False)
+    asm = corot_solver.Assembler(red, corot_solver.element_loads(red, zero))
+    sup = build_reduced(s, FieldSpec(), gravity=False)
+    return {"linear_ds0.1_hz": linear_first_frequency_hz(s, ds_mm=0.1),
+            "linear_ds0.05_hz": linear_first_frequency_hz(s, ds_mm=0.05),
+            "corot_hz": corot_f1(asm, asm.terms(np.zeros(red.n_dof))[2], lumped_mass_mg(red)),
+            "superelement_hz": superelement_f1(sup, Assembler(sup, element_loads(sup, zero)).terms(
+                np.zeros(sup.n_dof))[2])}
+
+
 def node_compliance(sample_name: str, volts: list[float], via_volts: list[float] | None = None) -> dict[str, Any]:
     """How firmly the corotational model's equilibrium holds its nodes: under ``volts`` (settled
     from the 0 V state, or via ``via_volts``), each node's height change per unit vertical force
@@ -307,6 +330,7 @@ def main(argv: list[str] | None = None) -> int:
                  **{k: {"fine_mm": ref[f"fine_{k}_dz_mm"], "corot_mm": v.tolist()}
                     for k, v in corot_paths(spec, args.piece_mm).items() if f"fine_{k}_dz_mm" in ref}})
         out["corot_step_ends_2x2_slack"] = corot_step_ends(PathSpec(), piece_mm=args.piece_mm)
+        out["first_modes"] = {name: first_modes(name) for name in ("1x8-beams", "4x4", "2x2-nonlinear")}
         out["corot_compliance_2x2_taut"] = node_compliance(mesh["sample"], vs[1])
         out["corot_compliance_2x2_slack"] = node_compliance(mesh["sample"], list(SLACK_DRIVE_2X2))
         four = random_drive(np.random.default_rng(5), build_network(get_sample("4x4")).current_matrix)
@@ -341,6 +365,10 @@ def main(argv: list[str] | None = None) -> int:
             if k in check and (k != "via_ramp" or check["ramp_steps"] > 1):
                 fine, corot = np.round(check[k]["fine_mm"], 3), np.round(check[k]["corot_mm"], 3)
                 print(f"  {k.replace('_', ' ')}: fine {fine}  corot {corot}")
+    for name, f in out.get("first_modes", {}).items():
+        print(f"{name} flat, unloaded: first mode of the linear frame mesh {f['linear_ds0.1_hz']:.2f} Hz (ds 0.1 mm), "
+              f"{f['linear_ds0.05_hz']:.2f} Hz (ds 0.05 mm); corot {f['corot_hz']:.2f} Hz, superelements "
+              f"{f['superelement_hz']:.2f} Hz")
     for end in out.get("corot_step_ends_2x2_slack", []):
         print(f"corot 2x2 damped step response to {list(SLACK_DRIVE_2X2)} ({end['path'].replace('_', ' ')}, zeta "
               f"{end['zeta']}): comes to rest at {np.round(end['end_mm'], 3)} (moved {end['last_10ms_mm']:.1e} mm "
