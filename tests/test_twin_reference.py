@@ -150,7 +150,7 @@ def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
 def _steps(fine: FineModel, current_ma: np.ndarray, n: int) -> np.ndarray:
     """``n`` time steps of the fine model under follower loads; its node heights (mm) after them."""
     for _ in range(n):
-        fine._apply_forces(current_ma)
+        fine.apply_forces(current_ma)
         mujoco.mj_step(fine.model, fine.data)
     return fine.node_z_mm()
 

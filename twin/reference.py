@@ -95,7 +95,7 @@ class FineModel:
         #: indices (into ``sample.node_names``) of the nodes this model carries, and their bodies
         carried = nodes_on_rods(sample, rods)
         self.nodes: list[int] = [k for k, _, _ in carried]
-        self._node_body = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for _, b, _ in carried])
+        self.node_body = np.array([mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) for _, b, _ in carried])
         # per rod: vertex body ids (-1 = pinned: no force needed), vertex address, beam per edge
         self._rods = []
         for rod in rods:
@@ -107,16 +107,17 @@ class FineModel:
             edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
             self._rods.append((np.where(free, ids, -1), adr, len(rod.points), edge_beam))
         self._rest = [rod.points.copy() for rod in rods]  # rest shape, for dead loads
-        # gravity from the true mass (the model's mass is scaled up to stiffen the edge constraints)
-        self._weight = np.zeros((m.nbody, 3))
+        #: per body, the weight of its true mass (mN; the model's mass is scaled up to stiffen the
+        #: edge constraints, so gravity is applied from here, not by MuJoCo)
+        self.weight_mn = np.zeros((m.nbody, 3))
         if settings.gravity:
-            self._weight[:, 2] = -m.body_mass / settings.mass_scale * GRAVITY_MM_MS2
+            self.weight_mn[:, 2] = -m.body_mass / settings.mass_scale * GRAVITY_MM_MS2
 
     def vertex_positions(self) -> list[NDArray[np.float64]]:
         return [np.array(self.data.flexvert_xpos[adr:adr + n]) for _, adr, n, _ in self._rods]
 
     def node_z_mm(self) -> NDArray[np.float64]:
-        return np.array(self.data.xpos[self._node_body, 2])
+        return np.array(self.data.xpos[self.node_body, 2])
 
     def set_vertex_damping(self, damping: float) -> None:
         """Viscous damping of every rod vertex's translation from now on (mN ms/mm)."""
@@ -132,8 +133,10 @@ class FineModel:
     def restore(self, snap: mujoco.MjData) -> None:
         mujoco.mj_copyData(self.data, self.model, snap)
 
-    def _apply_forces(self, beam_current_ma: NDArray[np.float64]) -> None:
-        self.data.xfrc_applied[:, :3] = self._weight
+    def apply_forces(self, beam_current_ma: NDArray[np.float64]) -> None:
+        """The loads of the current state into ``xfrc_applied``: the weight and the Lorentz forces
+        on the rods' current edges (``settings.follower``) or on their rest shape."""
+        self.data.xfrc_applied[:, :3] = self.weight_mn
         self.data.xfrc_applied[:, 3:] = 0.0
         shapes = self.vertex_positions() if self.settings.follower else self._rest
         for (bodies, _, _, edge_beam), pts in zip(self._rods, shapes, strict=True):
@@ -158,7 +161,7 @@ class FineModel:
         limit = hist[0]
         while steps < s.max_steps:
             for _ in range(s.check_steps):
-                self._apply_forces(cur)
+                self.apply_forces(cur)
                 mujoco.mj_step(self.model, self.data)
             steps += s.check_steps
             hist.append(self.node_z_mm())

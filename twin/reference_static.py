@@ -1,0 +1,416 @@
+"""The fine reference's equilibria by Newton on MuJoCo's own rod forces, not by time stepping.
+
+The fine MuJoCo rods (``twin.reference.FineModel``) creep towards equilibrium over ~10^4 steps
+(DESIGN.md §7), and the time-stepped settle stops on an extrapolation of that creep. This module
+finds the same rods' static equilibrium directly: the unknowns are MuJoCo's own coordinates (every
+free vertex's three slides and every unclamped edge's twist hinge) and the Lagrange multipliers of
+the model's own equality constraints (the rods' inextensible edges and the crossings' ``connect``),
+and the equations are
+
+    qfrc_passive(q) + Q_load(q) + J(q)' mu = 0,      c(q) = 0,
+
+with ``qfrc_passive`` MuJoCo's elastic rod forces (its discrete elastic rods: bending, twist, box
+section), ``Q_load`` the follower Lorentz forces on the current edges and the weight of the true
+mass (the same ``FineModel._apply_forces`` as the time-stepped settle), and ``c`` / ``J`` the
+equality constraints' violation and Jacobian (``efc_pos`` / ``efc_J``). Nothing of the physics is
+ours: MuJoCo evaluates every force; only the way to the equilibrium changes. The constraints hold
+exactly here (the time-stepped model's soft edges stretch by up to ~0.1%), and no mass scaling is
+needed, since the masses play no part in a static equilibrium.
+
+The tangent is MuJoCo's forces differentiated by central differences, cheap because they are
+local: a coordinate of a rod's vertex or edge acts only on the coordinates within two vertices of
+it on the same rod (tested), so coordinates five vertices apart are perturbed together
+(20 colours, 40 evaluations a tangent, whatever the model's size). MuJoCo's rods keep time-parallel
+reference frames in ``mjData.plastic``; they are initialised at the rest shape once (one step
+without load) and held fixed, so the forces are one function of ``q`` and the tangent is local
+(with fresh frames, propagated along the whole rod, every coordinate acts on all that follow it).
+
+Newton (with the constraint Hessian ``d(J' mu)/dq``, the edges' tension stiffness, in the tangent)
+follows the load path: from the current state the loads change in steps of the load factor that
+double after a quick convergence and halve after a failed one. Each answer's stability is the
+inertia of the regularised KKT matrix (negative pivots of its LDL' less the constraint count: the
+reduced Hessian's negative eigenvalues, by Sylvester's law and the Schur complement).
+
+Units: mm, mN, mA (MuJoCo's mm-mg-ms model).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import qdldl
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from twin.reference import FineModel
+
+F64 = NDArray[np.float64]
+
+#: coordinates closer than this many vertices along a rod may share a force row (measured: 2, so
+#: two coordinates > 4 apart never do; tests/test_twin_reference_static.py)
+REACH = 2
+#: central-difference step of the tangent (mm and rad)
+FD_STEP = 1e-6
+#: Newton is converged when no coordinate moves by more than this (mm or rad) and no constraint is
+#: violated by more than ``CONSTRAINT_TOL`` (mm)
+STEP_TOL = 1e-9
+CONSTRAINT_TOL = 1e-10
+MAX_NEWTON = 12
+#: a chord iteration's tangent is refreshed when an update shrinks by less than this factor
+CHORD_RATE = 0.25
+#: the smallest step of the load factor before a path is given up
+MIN_STEP = 1e-4
+
+
+@dataclass(frozen=True)
+class StaticResult:
+    """An equilibrium: node heights ``node_z_mm`` (of ``FineModel.nodes``), its coordinates and
+    multipliers, whether Newton converged, the largest force residual (mN), the reduced Hessian's
+    negative eigenvalues (0: a stable state), load steps, Newton iterations (each one evaluation of
+    the forces; a tangent costs 40 more) and wall time."""
+
+    node_z_mm: F64
+    q: F64
+    mu: F64
+    current_ma: F64
+    converged: bool
+    residual_mn: float
+    negative_eigenvalues: int
+    load_steps: int
+    newton: int
+    wall_s: float
+
+
+class FineStatics:
+    """Static equilibria of a :class:`twin.reference.FineModel`'s rods (see the module docstring).
+    The model's ``data`` is this object's workspace: it holds the last evaluated state."""
+
+    def __init__(self, fine: FineModel):
+        self.fine = fine
+        m, d = fine.model, fine.data
+        kinds = (mujoco.mjtJoint.mjJNT_SLIDE, mujoco.mjtJoint.mjJNT_HINGE)
+        if m.nq != m.nv or not np.all(np.isin(m.jnt_type, kinds)):
+            raise ValueError("FineStatics: expected a model of slide and hinge joints only (the fine rods)")
+        self.q_rest = m.qpos0.copy()
+        mujoco.mj_resetData(m, d)
+        d.xfrc_applied[:] = 0.0
+        mujoco.mj_step(m, d)  # initialises the rods' time-parallel frames at the rest shape
+        self.plastic = d.plastic.copy()
+        self.ne = 0
+        self._eval(self.q_rest)
+        self.ne = int(d.ne)
+        #: tangents computed so far (each 40 force evaluations)
+        self.tangents = 0
+        self._vertex_maps()
+        self._colours()
+
+    # --- structure -------------------------------------------------------------------------------
+
+    def _vertex_maps(self) -> None:
+        """Per free vertex body: its three slide dofs and the rotation R from them to world axes
+        (generalised force = R' F)."""
+        m, d = self.fine.model, self.fine.data
+        bodies = [b for b in range(m.nbody) if m.body_jntnum[b] == 3]
+        self._vbody = np.array(bodies, dtype=np.int64)
+        self._vdof = np.array([np.arange(m.body_dofadr[b], m.body_dofadr[b] + 3) for b in bodies], dtype=np.int64)
+        jac = np.zeros((3, m.nv))
+        rot = []
+        for b, dofs in zip(bodies, self._vdof, strict=True):
+            mujoco.mj_jacBody(m, d, jac, None, b)
+            rot.append(jac[:, dofs].copy())
+        self._vrot = np.array(rot)
+
+    def _colours(self) -> None:
+        """Each dof's rod and position along it (vertex j at j, edge e's twist at e + 0.5), the
+        sparsity pattern (rows within REACH on the same rod) and colour groups of dofs whose
+        patterns do not overlap."""
+        m = self.fine.model
+        rod_of: list[str] = []
+        pos = np.zeros(m.nv)
+        kind = np.zeros(m.nv, dtype=np.int64)
+        last_edge: dict[str, int] = {}
+        for j in range(m.nv):
+            jnt = m.dof_jntid[j]
+            if m.jnt_type[jnt] == mujoco.mjtJoint.mjJNT_SLIDE:
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.dof_bodyid[j])
+                rod, v = name.rsplit("_", 1)
+                rod_of.append(rod)
+                pos[j] = float(v)
+                kind[j] = j - m.body_dofadr[m.dof_bodyid[j]]
+                last_edge[rod] = max(last_edge.get(rod, 0), int(v))  # last vertex index, for now
+            else:
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, jnt)
+                hit = re.fullmatch(r"(.+)_twist(?:_(\d+))?", name or "")
+                if hit is None:
+                    raise ValueError(f"FineStatics: unexpected hinge joint {name!r}")
+                rod_of.append(hit.group(1))
+                pos[j] = float(hit.group(2)) + 0.5 if hit.group(2) is not None else -1.0
+                kind[j] = 3
+        for j in range(m.nv):  # '<rod>_twist' is the last edge's: between the last two vertices
+            if pos[j] < 0:
+                pos[j] = last_edge[rod_of[j]] + 1.5  # vertices of a pinned end carry no dofs
+        self._rod_of, self._pos = rod_of, pos
+        rods = sorted(set(rod_of))
+        rod_id = np.array([rods.index(r) for r in rod_of])
+        # pattern: same rod, |pos_i - pos_j| <= REACH
+        rows, cols = [], []
+        for r in range(len(rods)):
+            idx = np.flatnonzero(rod_id == r)
+            order = idx[np.argsort(pos[idx])]
+            p = pos[order]
+            lo = np.searchsorted(p, p - REACH - 1e-9, side="left")
+            hi = np.searchsorted(p, p + REACH + 1e-9, side="right")
+            for c, a, b in zip(order, lo, hi, strict=True):
+                rows.append(order[a:b])
+                cols.append(np.full(b - a, c))
+        self._prow = np.concatenate(rows)
+        self._pcol = np.concatenate(cols)
+        colour = kind * 5 + (np.floor(pos).astype(np.int64) % 5)
+        self._groups = [np.flatnonzero(colour == c) for c in np.unique(colour)]
+
+    # --- evaluations -----------------------------------------------------------------------------
+
+    def _eval(self, q: F64) -> None:
+        m, d = self.fine.model, self.fine.data
+        d.qpos[:] = q
+        d.qvel[:] = 0.0
+        d.plastic[:] = self.plastic
+        mujoco.mj_fwdPosition(m, d)
+        mujoco.mj_fwdVelocity(m, d)
+
+    def _constraints(self) -> tuple[F64, sp.csr_matrix]:
+        m, d = self.fine.model, self.fine.data
+        ne = self.ne
+        if mujoco.mj_isSparse(m):
+            nnz, adr = d.efc_J_rownnz[:ne], d.efc_J_rowadr[:ne]
+            idx = np.concatenate([np.arange(a, a + n) for a, n in zip(adr, nnz, strict=True)] + [np.zeros(0, int)])
+            jac = sp.csr_matrix((d.efc_J[idx], d.efc_J_colind[idx], np.r_[0, np.cumsum(nnz)]), shape=(ne, m.nv))
+        else:
+            jac = sp.csr_matrix(d.efc_J.reshape(-1, m.nv)[:ne])
+        return d.efc_pos[:ne].copy(), jac
+
+    def residual(self, q: F64, mu: F64, current_ma: F64, weight: float = 1.0) -> tuple[F64, F64]:
+        """Force residual (nv,) mN or mN mm, and constraint violations (ne,) mm, at ``q`` with
+        multipliers ``mu`` under the beam currents (mA) and ``weight`` times the rods' weight."""
+        fine = self.fine
+        d = fine.data
+        self._eval(q)
+        fine.apply_forces(current_ma)  # the same loads as the time-stepped settle
+        ext = d.xfrc_applied[self._vbody, :3] - (1.0 - weight) * fine.weight_mn[self._vbody]
+        gen = np.zeros(fine.model.nv)
+        gen[self._vdof] = np.einsum("nij,ni->nj", self._vrot, ext)
+        c, jac = self._constraints()
+        r = d.qfrc_passive + gen + jac.T @ mu
+        return r, c
+
+    def tangent(self, q: F64, mu: F64, current_ma: F64, weight: float = 1.0) -> tuple[sp.csc_matrix, sp.csr_matrix]:
+        """``A = -dR/dq`` (sparse, by coloured central differences) and the constraint Jacobian."""
+        nv = self.fine.model.nv
+        vals = np.zeros(len(self._prow))
+        for g in self._groups:
+            qp, qm = q.copy(), q.copy()
+            qp[g] += FD_STEP
+            qm[g] -= FD_STEP
+            rp, _ = self.residual(qp, mu, current_ma, weight)
+            rm, _ = self.residual(qm, mu, current_ma, weight)
+            diff = -(rp - rm) / (2 * FD_STEP)
+            sel = np.isin(self._pcol, g)
+            vals[sel] = diff[self._prow[sel]]
+        a = sp.csc_matrix((vals, (self._prow, self._pcol)), shape=(nv, nv))
+        self.residual(q, mu, current_ma, weight)
+        _, jac = self._constraints()
+        return a, jac
+
+    def node_z_mm(self, q: F64) -> F64:
+        self._eval(q)
+        return np.array(self.fine.data.xpos[self.fine.node_body, 2])
+
+    # --- solves ----------------------------------------------------------------------------------
+
+    def _factor(self, q: F64, mu: F64, cur: F64, weight: float) -> spla.SuperLU | None:
+        self.tangents += 1
+        a, jac = self.tangent(q, mu, cur, weight)
+        try:
+            return spla.splu(sp.bmat([[a, jac.T], [jac, None]], format="csc"))
+        except RuntimeError:  # singular
+            return None
+
+    def _newton(self, q: F64, mu: F64, cur: F64, weight: float, lu: spla.SuperLU | None,
+                chord: bool) -> tuple[F64, F64, bool, int, int, spla.SuperLU | None]:
+        """Newton's method from ``(q, mu)``; with ``chord``, the factorisation ``lu`` (if any) is
+        reused until an update shrinks by less than ``CHORD_RATE``, else every iteration has a
+        fresh tangent. Returns the state, whether it converged, the force evaluations and the
+        tangents it took, and the last factorisation (for the next load step)."""
+        nv = len(q)
+        prev = first = np.inf
+        tangents = 0
+        if not chord:
+            lu = None
+        for it in range(1, MAX_NEWTON + 1):
+            r, c = self.residual(q, mu, cur, weight)
+            fresh = lu is None
+            if lu is None:
+                lu, tangents = self._factor(q, mu, cur, weight), tangents + 1
+                if lu is None:
+                    return q, mu, False, it, tangents, None
+            sol = lu.solve(np.r_[r, -c])
+            size = float(np.abs(sol[:nv]).max()) if np.all(np.isfinite(sol)) else np.inf
+            if not np.isfinite(size) or size > 10 * min(first, 1.0):
+                if fresh:
+                    return q, mu, False, it, tangents, None
+                lu, prev = None, np.inf  # a stale tangent: refresh it and try again from here
+                continue
+            q, mu = q + sol[:nv], mu - sol[nv:]
+            first = min(first, size)
+            if size < STEP_TOL and float(np.abs(c).max()) < CONSTRAINT_TOL * 1e3:
+                _, c = self.residual(q, mu, cur, weight)
+                if float(np.abs(c).max()) < CONSTRAINT_TOL:
+                    return q, mu, True, it, tangents, lu
+            if not chord or size > CHORD_RATE * prev:
+                lu = None
+            prev = size
+        return q, mu, False, MAX_NEWTON, tangents, None
+
+    def negative_eigenvalues(self, q: F64, mu: F64, current_ma: F64) -> int:
+        """Negative eigenvalues of the reduced Hessian at ``(q, mu)`` (0: stable)."""
+        a, jac = self.tangent(q, mu, current_ma)
+        a = 0.5 * (a + a.T)
+        delta = 1e-10 * float(abs(a).max())
+        kkt = sp.bmat([[a, jac.T], [jac, -delta * sp.eye(self.ne)]], format="csc")
+        solver = qdldl.Solver(sp.triu(kkt, format="csc"))
+        _, d, _ = solver.factors()
+        return int(np.sum(np.asarray(d) < 0)) - self.ne
+
+    def solve(self, current_ma: F64, start: StaticResult | None = None, first_step: float = 0.25) -> StaticResult:
+        """The equilibrium under ``current_ma`` (mA, ``sample.beams`` order) and the weight, reached
+        from ``start`` (an earlier answer of this object; None: the unloaded rest shape, with every
+        load, weight included, growing together) along a load path of adaptive steps."""
+        t0 = time.perf_counter()
+        cur = np.asarray(current_ma, dtype=float)
+        if start is None:
+            q, mu, cur0, w0 = self.q_rest.copy(), np.zeros(self.ne), np.zeros_like(cur), 0.0
+        else:
+            q, mu, cur0, w0 = start.q.copy(), start.mu.copy(), start.current_ma, 1.0
+        lam, step, steps, newton, ok = 0.0, first_step, 0, 0, True
+        lu: spla.SuperLU | None = None
+        last: tuple[float, F64, F64] | None = None  # the previous path point, for a secant predictor
+        while lam < 1.0 and step >= MIN_STEP:
+            t = min(1.0, lam + step)
+            loads = (cur0 + t * (cur - cur0), w0 + t * (1.0 - w0))
+            ok = False
+            if last is not None:  # a chord Newton from the secant predictor, the cheap try
+                f = (t - lam) / (lam - last[0])
+                q1, mu1, ok, its, tangents, lu1 = self._newton(q + f * (q - last[1]), mu + f * (mu - last[2]),
+                                                              *loads, lu, chord=True)
+                newton += its
+            if not ok:  # full Newton from the last point (the predictor can overshoot a bend of the path)
+                q1, mu1, ok, its, tangents, lu1 = self._newton(q, mu, *loads, None, chord=False)
+                newton += its
+            if ok:
+                last = (lam, q, mu)
+                q, mu, lam, steps, lu = q1, mu1, t, steps + 1, lu1
+                if tangents <= 3:
+                    step *= 2
+            else:
+                step /= 2
+                lu = None
+        done = lam >= 1.0
+        r, _ = self.residual(q, mu, cur)
+        neg = self.negative_eigenvalues(q, mu, cur)
+        return StaticResult(self.node_z_mm(q), q, mu, cur.copy(), done, float(np.abs(r).max()), neg, steps, newton,
+                            time.perf_counter() - t0)
+
+
+# --- reference data ------------------------------------------------------------------------------
+
+#: the rod edge lengths of the static beam reference (mm), coarsest first
+BEAM_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
+
+
+def beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5)) -> dict[str, object]:
+    """Static equilibria of one beam of the ``1x8-beams`` preset (row 3, no gravity; the fine
+    reference's single-beam case) under several currents, each solved from the previous one."""
+    from twin.actuation.field import FieldSpec
+    from twin.fidelity import beam_currents_for
+    from twin.reference import FineSettings
+    from twin.samples import get_sample
+
+    sample = get_sample("1x8-beams")
+    settings = FineSettings(ds_mm=ds_mm, gravity=False, mass_scale=1.0)
+    statics = FineStatics(FineModel(sample, FieldSpec(), settings, only_chains=("row3",)))
+    k = statics.fine.nodes.index(sample.node_names.index("n3_0"))
+    cases, last = [], None
+    for i in currents_ma:
+        last = statics.solve(beam_currents_for(sample, "row3", i), start=last)
+        cases.append(_case({"current_ma": i}, last, float(last.node_z_mm[k])))
+        print(f"ds {ds_mm} mm, {i} mA: {last.node_z_mm[k]:.5f} mm ({last.load_steps} load steps, "
+              f"{last.newton} Newton iterations, {last.wall_s:.0f} s)", flush=True)
+    return {"sample": "1x8-beams", "chain": "row3", "node": "n3_0", "ds_mm": ds_mm, "dofs": statics.fine.model.nv,
+            "constraints": statics.ne, "cases": cases}
+
+
+def mesh_cases(ds_mm: float, volts: tuple[tuple[float, ...], ...] | None = None,
+               sample_name: str = "2x2-nonlinear") -> dict[str, object]:
+    """Static equilibria of a whole mesh (gravity on): the 0 V state from the rest shape, then each
+    voltage vector from the 0 V state; node heights relative to the 0 V state (mm)."""
+    from twin.actuation.field import FieldSpec
+    from twin.actuation.network import build_network
+    from twin.reference import MESH_VOLTS_2X2, FineSettings
+    from twin.samples import get_sample
+
+    sample = get_sample(sample_name)
+    net = build_network(sample)
+    statics = FineStatics(FineModel(sample, FieldSpec(), FineSettings(ds_mm=ds_mm, mass_scale=1.0)))
+    base = statics.solve(np.zeros(len(sample.beams)))
+    print(f"{sample_name} ds {ds_mm} mm, 0 V: {np.round(base.node_z_mm, 4)} ({base.wall_s:.0f} s)", flush=True)
+    cases = []
+    for v in MESH_VOLTS_2X2 if volts is None else volts:
+        r = statics.solve(net.current_matrix @ np.asarray(v, dtype=float), start=base)
+        dz = r.node_z_mm - base.node_z_mm
+        cases.append(_case({"volts": list(v)}, r, dz.tolist()))
+        print(f"{sample_name} ds {ds_mm} mm, {list(v)}: {np.round(dz, 4)} ({r.load_steps} load steps, "
+              f"{r.newton} Newton iterations, {r.wall_s:.0f} s)", flush=True)
+    return {"sample": sample_name, "ds_mm": ds_mm, "dofs": statics.fine.model.nv, "constraints": statics.ne,
+            "base_z_mm": base.node_z_mm.tolist(), "base": _case({}, base, None), "cases": cases}
+
+
+def _case(head: dict[str, object], r: StaticResult, dz: object) -> dict[str, object]:
+    out = dict(head)
+    if dz is not None:
+        out["node_dz_mm"] = dz
+    out.update(converged=r.converged, residual_mn=r.residual_mn, negative_eigenvalues=r.negative_eigenvalues,
+               load_steps=r.load_steps, newton=r.newton, wall_s=round(r.wall_s, 1))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+    import json
+    from pathlib import Path
+
+    p = argparse.ArgumentParser(prog="python -m twin.reference_static", description=__doc__.split("\n")[0])
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--what", choices=("beam", "mesh"), default="beam")
+    p.add_argument("--ds", type=float, nargs="+", default=None,
+                   help=f"rod edge lengths (mm; beam default {' '.join(map(str, BEAM_DS_MM))}, mesh 0.1 0.05)")
+    args = p.parse_args(argv)
+    if args.ds is not None and not all(np.isfinite(d) and d > 0 for d in args.ds):
+        p.error(f"--ds: expected positive edge lengths in mm, got {args.ds}")
+    data: dict[str, object] = {}
+    if args.what == "beam":
+        data["single_beam"] = [beam_cases(ds) for ds in (args.ds or BEAM_DS_MM)]
+    else:
+        data["mesh"] = [mesh_cases(ds) for ds in (args.ds or (0.1, 0.05))]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(data, indent=1))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
