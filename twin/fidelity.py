@@ -6,6 +6,9 @@ Prints the figures the README quotes in "Where they disagree" and "Linearity":
   currents, from flat and warm (continuation in current), against ``tests/data/fine_reference.json``;
 - the ``2x2-nonlinear`` mesh (gravity on, and off): node heights against
   ``tests/data/fine_reference_2x2.json``;
+- the same beam and the 2x2 against the static solve of the fine rods at several resolutions
+  (``tests/data/fine_static.json``, ``twin.reference_static``), with the corotational model at
+  its pieces and at 0.175 mm;
 - linearity: C by least squares on 60 random drives within the limits, max and RMS error of
   u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2;
 - the corotational 2x2's stiffening: its largest node height with the W and N ports at 4 s V;
@@ -318,6 +321,22 @@ def main(argv: list[str] | None = None) -> int:
                 row[f"corot_{p:g}mm_mm"] = beams[p][row["current_ma"]]
         for row, c in zip(out["mesh"], fast_mesh(mesh["sample"], vs, piece_mm=args.piece_mm), strict=True):
             row[f"corot_{args.piece_mm:g}mm_mm"] = c.tolist()
+        static_file = DATA / "fine_static.json"  # the fine rods' static solve (twin.reference_static)
+        if static_file.exists():
+            static = json.loads(static_file.read_text())
+            small = fast_beam(currents, piece_mm=0.175)
+            out["beam_static"] = [
+                {"current_ma": i, f"corot_{args.piece_mm:g}mm_mm": beams[args.piece_mm][i],
+                 "corot_0.175mm_mm": small[i],
+                 **{f"fine_static_ds{e['ds_mm']:g}_mm": c["node_dz_mm"]
+                    for e in static["single_beam"] for c in e["cases"] if c["current_ma"] == i}} for i in currents]
+            for entry in static.get("mesh", []):
+                sv = [c["volts"] for c in entry["cases"]]
+                out.setdefault("mesh_static", []).extend(
+                    {"ds_mm": entry["ds_mm"], "volts": v, "fine_static_mm": c["node_dz_mm"],
+                     f"corot_{args.piece_mm:g}mm_mm": f.tolist()}
+                    for v, c, f in zip(sv, entry["cases"], fast_mesh(entry["sample"], sv, piece_mm=args.piece_mm),
+                                       strict=True))
         out["corot_path_spread_2x2_taut"] = path_spread(mesh["sample"], vs[1], piece_mm=args.piece_mm)
         out["corot_response_curve_2x2"] = response_curve(mesh["sample"], piece_mm=args.piece_mm)
         out["corot_path_spread_2x2_slack"] = path_spread(mesh["sample"], list(SLACK_DRIVE_2X2), piece_mm=args.piece_mm)

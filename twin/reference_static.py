@@ -31,6 +31,9 @@ double after a quick convergence and halve after a failed one. Each answer's sta
 inertia of the regularised KKT matrix (negative pivots of its LDL' less the constraint count: the
 reduced Hessian's negative eigenvalues, by Sylvester's law and the Schur complement).
 
+``python -m twin.reference_static --out tests/data/fine_static.json`` makes the refinement study
+the tests read (one beam at ds 0.2 ... 0.0125 mm, the 2x2 mesh at 0.1 mm; ~1 h on 2 cores).
+
 Units: mm, mN, mA (MuJoCo's mm-mg-ms model).
 """
 
@@ -328,8 +331,13 @@ class FineStatics:
 
 # --- reference data ------------------------------------------------------------------------------
 
-#: the rod edge lengths of the static beam reference (mm), coarsest first
+#: the fine rods' default resolution for equilibria (mm): halving it changes the beam's answer by
+#: at most 1.2% up to 27.5 mA (the twin issue asks < 2%; tests/data/fine_static.json)
+DEFAULT_DS_MM = 0.025
+#: the rod edge lengths of the static beam reference (mm), coarsest first: down to half the default
 BEAM_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
+#: the static 2x2 mesh reference's (~5 min a case at 0.1 mm; finer ones take hours)
+MESH_DS_MM: tuple[float, ...] = (0.1,)
 
 
 def beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5)) -> dict[str, object]:
@@ -395,19 +403,20 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m twin.reference_static", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--what", choices=("beam", "mesh"), default="beam")
+    p.add_argument("--what", choices=("beam", "mesh", "all"), default="all")
     p.add_argument("--ds", type=float, nargs="+", default=None,
-                   help=f"rod edge lengths (mm; beam default {' '.join(map(str, BEAM_DS_MM))}, mesh 0.1 0.05)")
+                   help=f"rod edge lengths (mm; default: beam {' '.join(map(str, BEAM_DS_MM))}, "
+                        f"mesh {' '.join(map(str, MESH_DS_MM))})")
     args = p.parse_args(argv)
     if args.ds is not None and not all(np.isfinite(d) and d > 0 for d in args.ds):
         p.error(f"--ds: expected positive edge lengths in mm, got {args.ds}")
-    data: dict[str, object] = {}
-    if args.what == "beam":
-        data["single_beam"] = [beam_cases(ds) for ds in (args.ds or BEAM_DS_MM)]
-    else:
-        data["mesh"] = [mesh_cases(ds) for ds in (args.ds or (0.1, 0.05))]
+    data: dict[str, list[dict[str, object]]] = {}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(data, indent=1))
+    jobs = ([("single_beam", beam_cases, ds) for ds in (args.ds or BEAM_DS_MM)] if args.what != "mesh" else []) + \
+        ([("mesh", mesh_cases, ds) for ds in (args.ds or MESH_DS_MM)] if args.what != "beam" else [])
+    for key, run, ds in jobs:
+        data.setdefault(key, []).append(run(ds))
+        args.out.write_text(json.dumps(data, indent=1))  # after every resolution: a long run keeps its parts
     print(f"wrote {args.out}")
     return 0
 
