@@ -64,8 +64,10 @@ FD_STEP = 1e-6
 STEP_TOL = 1e-9
 CONSTRAINT_TOL = 1e-10
 MAX_NEWTON = 12
+#: a chord attempt's limit of force evaluations (each chord iteration costs one)
+MAX_CHORD = 40
 #: a chord iteration's tangent is refreshed when an update shrinks by less than this factor
-CHORD_RATE = 0.25
+CHORD_RATE = 0.5
 #: the smallest step of the load factor before a path is given up
 MIN_STEP = 1e-4
 
@@ -104,7 +106,6 @@ class FineStatics:
         d.xfrc_applied[:] = 0.0
         mujoco.mj_step(m, d)  # initialises the rods' time-parallel frames at the rest shape
         self.plastic = d.plastic.copy()
-        self.ne = 0
         self._eval(self.q_rest)
         self.ne = int(d.ne)
         #: tangents computed so far (each 40 force evaluations)
@@ -145,7 +146,7 @@ class FineStatics:
                 rod_of.append(rod)
                 pos[j] = float(v)
                 kind[j] = j - m.body_dofadr[m.dof_bodyid[j]]
-                last_edge[rod] = max(last_edge.get(rod, 0), int(v))  # last vertex index, for now
+                last_edge[rod] = max(last_edge.get(rod, 0), int(v))  # the last vertex with dofs
             else:
                 name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, jnt)
                 hit = re.fullmatch(r"(.+)_twist(?:_(\d+))?", name or "")
@@ -154,9 +155,9 @@ class FineStatics:
                 rod_of.append(hit.group(1))
                 pos[j] = float(hit.group(2)) + 0.5 if hit.group(2) is not None else -1.0
                 kind[j] = 3
-        for j in range(m.nv):  # '<rod>_twist' is the last edge's: between the last two vertices
+        for j in range(m.nv):  # '<rod>_twist' is a free last edge's, between the last two vertices
             if pos[j] < 0:
-                pos[j] = last_edge[rod_of[j]] + 1.5  # vertices of a pinned end carry no dofs
+                pos[j] = last_edge[rod_of[j]] - 0.5
         self._rod_of, self._pos = rod_of, pos
         rods = sorted(set(rod_of))
         rod_id = np.array([rods.index(r) for r in rod_of])
@@ -252,9 +253,10 @@ class FineStatics:
         nv = len(q)
         prev = first = np.inf
         tangents = 0
+        limit = MAX_CHORD if chord else MAX_NEWTON
         if not chord:
             lu = None
-        for it in range(1, MAX_NEWTON + 1):
+        for it in range(1, limit + 1):
             r, c = self.residual(q, mu, cur, weight)
             fresh = lu is None
             if lu is None:
@@ -277,7 +279,7 @@ class FineStatics:
             if not chord or size > CHORD_RATE * prev:
                 lu = None
             prev = size
-        return q, mu, False, MAX_NEWTON, tangents, None
+        return q, mu, False, limit, tangents, None
 
     def negative_eigenvalues(self, q: F64, mu: F64, current_ma: F64) -> int:
         """Negative eigenvalues of the reduced Hessian at ``(q, mu)`` (0: stable)."""
@@ -305,12 +307,12 @@ class FineStatics:
         while lam < 1.0 and step >= MIN_STEP:
             t = min(1.0, lam + step)
             loads = (cur0 + t * (cur - cur0), w0 + t * (1.0 - w0))
-            ok = False
-            if last is not None:  # a chord Newton from the secant predictor, the cheap try
+            qp, mup = q, mu
+            if last is not None:  # predict along the secant of the last two path points
                 f = (t - lam) / (lam - last[0])
-                q1, mu1, ok, its, tangents, lu1 = self._newton(q + f * (q - last[1]), mu + f * (mu - last[2]),
-                                                              *loads, lu, chord=True)
-                newton += its
+                qp, mup = q + f * (q - last[1]), mu + f * (mu - last[2])
+            q1, mu1, ok, its, tangents, lu1 = self._newton(qp, mup, *loads, lu, chord=True)  # the cheap try
+            newton += its
             if not ok:  # full Newton from the last point (the predictor can overshoot a bend of the path)
                 q1, mu1, ok, its, tangents, lu1 = self._newton(q, mu, *loads, None, chord=False)
                 newton += its
@@ -407,15 +409,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ds", type=float, nargs="+", default=None,
                    help=f"rod edge lengths (mm; default: beam {' '.join(map(str, BEAM_DS_MM))}, "
                         f"mesh {' '.join(map(str, MESH_DS_MM))})")
+    p.add_argument("--append", action="store_true",
+                   help="add to (or replace resolutions in) an existing --out file instead of starting anew")
     args = p.parse_args(argv)
     if args.ds is not None and not all(np.isfinite(d) and d > 0 for d in args.ds):
         p.error(f"--ds: expected positive edge lengths in mm, got {args.ds}")
     data: dict[str, list[dict[str, object]]] = {}
+    if args.append and args.out.exists():
+        data = json.loads(args.out.read_text())
     args.out.parent.mkdir(parents=True, exist_ok=True)
     jobs = ([("single_beam", beam_cases, ds) for ds in (args.ds or BEAM_DS_MM)] if args.what != "mesh" else []) + \
         ([("mesh", mesh_cases, ds) for ds in (args.ds or MESH_DS_MM)] if args.what != "beam" else [])
     for key, run, ds in jobs:
-        data.setdefault(key, []).append(run(ds))
+        entries = [e for e in data.get(key, []) if e["ds_mm"] != ds]  # a resolution run again replaces its entry
+        data[key] = sorted([*entries, run(ds)], key=lambda e: -float(e["ds_mm"]))  # type: ignore[arg-type]
         args.out.write_text(json.dumps(data, indent=1))  # after every resolution: a long run keeps its parts
     print(f"wrote {args.out}")
     return 0
