@@ -20,6 +20,9 @@ that the fast model is tested against (the single beams take ~30 min, the 2x2 me
 ends in one state along a slow ramp, a sudden step and a start from rest (:func:`path_cases`),
 and whether the state the reference's own undamped step reaches is an equilibrium
 (:func:`zero_step_case`, alone with ``--what zero-step``).
+
+The same rods' static equilibria, without the creep and its extrapolation, and at resolutions a
+time-stepped settle cannot reach: ``twin.reference_static`` (Newton on MuJoCo's own forces).
 """
 
 from __future__ import annotations
