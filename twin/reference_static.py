@@ -158,7 +158,6 @@ class FineStatics:
         for j in range(m.nv):  # '<rod>_twist' is a free last edge's, between the last two vertices
             if pos[j] < 0:
                 pos[j] = last_edge[rod_of[j]] - 0.5
-        self._rod_of, self._pos = rod_of, pos
         rods = sorted(set(rod_of))
         rod_id = np.array([rods.index(r) for r in rod_of])
         # pattern: same rod, |pos_i - pos_j| <= REACH
@@ -176,6 +175,8 @@ class FineStatics:
         self._pcol = np.concatenate(cols)
         colour = kind * 5 + (np.floor(pos).astype(np.int64) % 5)
         self._groups = [np.flatnonzero(colour == c) for c in np.unique(colour)]
+        #: per group, which pattern entries its columns fill (fixed, so not searched every tangent)
+        self._group_entries = [np.flatnonzero(np.isin(self._pcol, g)) for g in self._groups]
 
     # --- evaluations -----------------------------------------------------------------------------
 
@@ -192,7 +193,8 @@ class FineStatics:
         ne = self.ne
         if mujoco.mj_isSparse(m):
             nnz, adr = d.efc_J_rownnz[:ne], d.efc_J_rowadr[:ne]
-            idx = np.concatenate([np.arange(a, a + n) for a, n in zip(adr, nnz, strict=True)] + [np.zeros(0, int)])
+            starts = np.cumsum(nnz) - nnz  # each row's first entry in the compressed arrays below
+            idx = np.repeat(adr - starts, nnz) + np.arange(int(nnz.sum()))
             jac = sp.csr_matrix((d.efc_J[idx], d.efc_J_colind[idx], np.r_[0, np.cumsum(nnz)]), shape=(ne, m.nv))
         else:
             jac = sp.csr_matrix(d.efc_J.reshape(-1, m.nv)[:ne])
@@ -216,17 +218,15 @@ class FineStatics:
         """``A = -dR/dq`` (sparse, by coloured central differences) and the constraint Jacobian."""
         nv = self.fine.model.nv
         vals = np.zeros(len(self._prow))
-        for g in self._groups:
+        for g, sel in zip(self._groups, self._group_entries, strict=True):
             qp, qm = q.copy(), q.copy()
             qp[g] += FD_STEP
             qm[g] -= FD_STEP
             rp, _ = self.residual(qp, mu, current_ma, weight)
             rm, _ = self.residual(qm, mu, current_ma, weight)
-            diff = -(rp - rm) / (2 * FD_STEP)
-            sel = np.isin(self._pcol, g)
-            vals[sel] = diff[self._prow[sel]]
+            vals[sel] = -(rp - rm)[self._prow[sel]] / (2 * FD_STEP)
         a = sp.csc_matrix((vals, (self._prow, self._pcol)), shape=(nv, nv))
-        self.residual(q, mu, current_ma, weight)
+        self._eval(q)  # the constraint Jacobian at q itself (no loads needed)
         _, jac = self._constraints()
         return a, jac
 
