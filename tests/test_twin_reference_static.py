@@ -147,3 +147,42 @@ def test_the_static_2x2_agrees_with_the_time_stepped_one_and_the_corotational_mo
         scale = np.abs(z).max()
         assert np.abs(by_volts[tuple(case["volts"])] - z).max() < 0.015 * scale, case["volts"]
         assert np.abs(c - z).max() < 0.05 * scale, case["volts"]
+
+
+def _beam_statics(ds_mm: float) -> FineStatics:
+    settings = FineSettings(ds_mm=ds_mm, gravity=False, mass_scale=1.0)
+    return FineStatics(FineModel(get_sample("1x8-beams"), FieldSpec(), settings, only_chains=("row3",)))
+
+
+def test_a_state_transferred_to_the_same_resolution_is_the_same_state():
+    """``transfer`` between two models of one resolution gives back every coordinate (the
+    edge rotations it interpolates reproduce the edges they came from), on a 2x2 with a cut beam
+    (rods with a free end, whose last edge has a twist) sagging under its weight."""
+    from twin.reference_static import transfer
+
+    s = get_sample("2x2-nonlinear")
+    make = lambda: FineStatics(FineModel(s, FieldSpec(), FineSettings(ds_mm=0.5, mass_scale=1.0),  # noqa: E731
+                                         cut=("row0.1",)))
+    a, b = make(), make()
+    r = a.solve(np.zeros(len(s.beams)))
+    assert r.converged and np.abs(r.q).max() > 0.1 and np.abs(r.q[a.dof_kind == 3]).max() > 1e-3
+    assert np.abs(transfer(a, r.q, b) - r.q).max() < 1e-9
+
+
+@pytest.mark.parametrize("current_ma", [0.5, 27.5])
+def test_a_coarse_answer_refined_is_the_finer_rods_own_answer(current_ma):
+    """Nested refinement: a beam's equilibrium at ds 0.4 mm carried onto the ds 0.2 mm rods and
+    solved there (``solve_near``: relaxation, then a homotopy) is the equilibrium that the 0.2 mm
+    rods reached along their own load path (the stored refinement study), at a small load, where
+    the transferred state's errors outweigh the load, and in the stiffening range, where the two
+    resolutions differ by ~20%."""
+    from twin.reference_static import transfer
+
+    coarse, fine = _beam_statics(0.4), _beam_statics(0.2)
+    cur = beam_currents_for(fine.fine.sample, "row3", current_ma)
+    near = fine.solve_near(transfer(coarse, coarse.solve(cur).q, fine), cur)
+    assert near.converged and near.negative_eigenvalues == 0
+    k = fine.fine.nodes.index(fine.fine.sample.node_names.index("n3_0"))
+    assert near.node_z_mm[k] == pytest.approx(_static_beam()[0.2][current_ma], rel=1e-6)
+    r, c = fine.residual(near.q, near.mu, cur)
+    assert np.abs(r).max() < 1e-9 and np.abs(c).max() < 1e-10

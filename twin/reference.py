@@ -43,7 +43,7 @@ from numpy.typing import NDArray
 from twin.actuation.field import FieldSpec, field_at
 from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
 from twin.fidelity import DATA, SLACK_DRIVE_2X2, PathSpec, beam_currents_for, corot_paths
-from twin.models.device import device_xml, nodes_on_rods
+from twin.models.device import RodPiece, device_xml, nodes_on_rods
 from twin.samples import Sample, get_sample
 from twin.statics.superelement import GRAVITY_MM_MS2
 
@@ -109,6 +109,8 @@ class FineModel:
             adr = int(m.flex_vertadr[flex])
             edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
             self._rods.append((np.where(free, ids, -1), adr, len(rod.points), edge_beam))
+        #: the rods as built (rest points, and per point its beam and arc fraction within it)
+        self.rods: tuple[RodPiece, ...] = tuple(rods)
         self._rest = [rod.points.copy() for rod in rods]  # rest shape, for dead loads
         #: per body, the weight of its true mass (mN; the model's mass is scaled up to stiffen the
         #: edge constraints, so gravity is applied from here, not by MuJoCo)

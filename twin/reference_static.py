@@ -39,8 +39,10 @@ Units: mm, mN, mA (MuJoCo's mm-mg-ms model).
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import mujoco
@@ -49,7 +51,9 @@ import qdldl
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation, Slerp
 
+from twin.models.device import RodPiece
 from twin.reference import FineModel
 
 F64 = NDArray[np.float64]
@@ -70,6 +74,10 @@ MAX_CHORD = 40
 CHORD_RATE = 0.5
 #: the smallest step of the load factor before a path is given up
 MIN_STEP = 1e-4
+#: :meth:`FineStatics.relax`'s first regularising stiffness (mN/mm per slide; a hundredth of it,
+#: mN mm/rad, per twist) and its iterations before a homotopy takes over
+RELAX_STIFFNESS = 1.0
+RELAX_ITERATIONS = 20
 
 
 @dataclass(frozen=True)
@@ -128,6 +136,9 @@ class FineStatics:
             mujoco.mj_jacBody(m, d, jac, None, b)
             rot.append(jac[:, dofs].copy())
         self._vrot = np.array(rot)
+        self._vrest = np.array(d.xpos[self._vbody])  # (the model is at q_rest here)
+        #: every rod's vertices at rest as compiled (the MJCF's points are rounded to 1e-6 mm)
+        self.rest_shapes = self.fine.vertex_positions()
 
     def _colours(self) -> None:
         """Each dof's rod and position along it (vertex j at j, edge e's twist at e + 0.5), the
@@ -160,6 +171,9 @@ class FineStatics:
                 pos[j] = last_edge[rod_of[j]] - 0.5
         rods = sorted(set(rod_of))
         rod_id = np.array([rods.index(r) for r in rod_of])
+        #: per dof: its rod's name, place along the rod (vertex j at j, edge e at e + 0.5), and kind
+        #: (0-2: a vertex's slide, 3: an edge's twist)
+        self.dof_rod, self.dof_pos, self.dof_kind = np.array(rod_of), pos, kind
         # pattern: same rod, |pos_i - pos_j| <= REACH
         rows, cols = [], []
         for r in range(len(rods)):
@@ -236,15 +250,21 @@ class FineStatics:
 
     # --- solves ----------------------------------------------------------------------------------
 
-    def _factor(self, q: F64, mu: F64, cur: F64, weight: float) -> spla.SuperLU | None:
+    def _residual(self, q: F64, mu: F64, load: _Load) -> tuple[F64, F64]:
+        r, c = self.residual(q, mu, load.current_ma, load.weight)
+        if load.offset is not None:
+            r, c = r - load.offset[0], c - load.offset[1]
+        return r, c
+
+    def _factor(self, q: F64, mu: F64, load: _Load) -> spla.SuperLU | None:
         self.tangents += 1
-        a, jac = self.tangent(q, mu, cur, weight)
+        a, jac = self.tangent(q, mu, load.current_ma, load.weight)  # (an offset is constant: no part of it)
         try:
             return spla.splu(sp.bmat([[a, jac.T], [jac, None]], format="csc"))
         except RuntimeError:  # singular
             return None
 
-    def _newton(self, q: F64, mu: F64, cur: F64, weight: float, lu: spla.SuperLU | None,
+    def _newton(self, q: F64, mu: F64, load: _Load, lu: spla.SuperLU | None,
                 chord: bool) -> tuple[F64, F64, bool, int, int, spla.SuperLU | None]:
         """Newton's method from ``(q, mu)``; with ``chord``, the factorisation ``lu`` (if any) is
         reused until an update shrinks by less than ``CHORD_RATE``, else every iteration has a
@@ -257,10 +277,10 @@ class FineStatics:
         if not chord:
             lu = None
         for it in range(1, limit + 1):
-            r, c = self.residual(q, mu, cur, weight)
+            r, c = self._residual(q, mu, load)
             fresh = lu is None
             if lu is None:
-                lu, tangents = self._factor(q, mu, cur, weight), tangents + 1
+                lu, tangents = self._factor(q, mu, load), tangents + 1
                 if lu is None:
                     return q, mu, False, it, tangents, None
             sol = lu.solve(np.r_[r, -c])
@@ -273,7 +293,7 @@ class FineStatics:
             q, mu = q + sol[:nv], mu - sol[nv:]
             first = min(first, size)
             if size < STEP_TOL and float(np.abs(c).max()) < CONSTRAINT_TOL * 1e3:
-                _, c = self.residual(q, mu, cur, weight)
+                _, c = self._residual(q, mu, load)
                 if float(np.abs(c).max()) < CONSTRAINT_TOL:
                     return q, mu, True, it, tangents, lu
             if not chord or size > CHORD_RATE * prev:
@@ -291,6 +311,14 @@ class FineStatics:
         _, d, _ = solver.factors()
         return int(np.sum(np.asarray(d) < 0)) - self.ne
 
+    def multipliers(self, q: F64, current_ma: F64, weight: float = 1.0) -> F64:
+        """The constraint multipliers that best balance the forces at ``q`` (least squares:
+        ``J J' mu = -J f``), a start for Newton from a state not solved on this model."""
+        f, _ = self.residual(q, np.zeros(self.ne), current_ma, weight)
+        _, jac = self._constraints()
+        jjt = (jac @ jac.T).tocsc()
+        return np.asarray(spla.spsolve(jjt, -(jac @ f)))
+
     def solve(self, current_ma: F64, start: StaticResult | None = None, first_step: float = 0.25) -> StaticResult:
         """The equilibrium under ``current_ma`` (mA, ``sample.beams`` order) and the weight, reached
         from ``start`` (an earlier answer of this object; None: the unloaded rest shape, with every
@@ -301,20 +329,80 @@ class FineStatics:
             q, mu, cur0, w0 = self.q_rest.copy(), np.zeros(self.ne), np.zeros_like(cur), 0.0
         else:
             q, mu, cur0, w0 = start.q.copy(), start.mu.copy(), start.current_ma, 1.0
+        return self._follow(q, mu, lambda t: _Load(cur0 + t * (cur - cur0), w0 + t * (1.0 - w0)), cur, first_step, t0)
+
+    def relax(self, q: F64, mu: F64, current_ma: F64,
+              iterations: int = RELAX_ITERATIONS) -> tuple[F64, F64, bool, int]:
+        """Pseudo-transient continuation from ``(q, mu)`` under ``current_ma`` (and the weight):
+        Newton steps on ``A + lambda D`` (``D``: 1 per slide, 0.01 per twist), with ``lambda``
+        from ``RELAX_STIFFNESS`` shrinking as the residual does (switched evolution relaxation)
+        and growing tenfold on a step that more than doubles it. It takes out the stiff errors
+        of a state that is not an equilibrium (a transferred one's: edge stretches, in-plane kinks)
+        without the soft modes running off, and ends in Newton's method where the residual has
+        gone. Returns the state, whether it converged (``STEP_TOL``, ``CONSTRAINT_TOL``) and the
+        force evaluations it took."""
+        nv = len(q)
+        scale = sp.diags(np.where(self.dof_kind < 3, 1.0, 0.01))
+        lam = RELAX_STIFFNESS
+        r, c = self.residual(q, mu, current_ma)
+        norm, evals = float(np.abs(r).max()), 1
+        for _ in range(iterations):
+            a, jac = self.tangent(q, mu, current_ma)
+            self.tangents += 1
+            while True:
+                try:
+                    sol = spla.splu(sp.bmat([[a + lam * scale, jac.T], [jac, None]], format="csc")).solve(np.r_[r, -c])
+                except RuntimeError:  # singular
+                    sol = np.full(nv + self.ne, np.nan)
+                q1, mu1 = q + sol[:nv], mu - sol[nv:]
+                r1, c1 = self.residual(q1, mu1, current_ma) if np.all(np.isfinite(sol)) else (sol, sol)
+                evals += 1
+                norm1 = float(np.abs(r1).max())
+                if np.isfinite(norm1) and norm1 <= 2.0 * norm:
+                    break
+                lam *= 10.0
+                if lam > 1e6 * RELAX_STIFFNESS:
+                    return q, mu, False, evals
+            size = float(np.abs(sol[:nv]).max())
+            lam *= max(norm1 / norm, 0.01)
+            q, mu, r, c, norm = q1, mu1, r1, c1, norm1
+            if size < STEP_TOL and float(np.abs(c).max()) < CONSTRAINT_TOL:
+                return q, mu, True, evals
+        return q, mu, False, evals
+
+    def solve_near(self, q0: F64, current_ma: F64) -> StaticResult:
+        """The equilibrium under ``current_ma`` (and the weight) next to ``q0``, a state that is
+        not one of this model's equilibria (e.g. :func:`transfer`'s of another resolution's
+        answer): :meth:`relax` from it, and where that has not converged, a Newton homotopy from
+        where it got to, ``R(q) - (1 - t) R(q1) = 0`` followed from ``t = 0`` (where ``q1`` is
+        the answer) to 1 in the adaptive steps of :meth:`solve`."""
+        t0 = time.perf_counter()
+        cur = np.asarray(current_ma, dtype=float)
+        q, mu, done, evals = self.relax(np.asarray(q0, dtype=float).copy(), np.zeros(self.ne), cur)
+        if done:
+            return self._result(q, mu, cur, True, 0, evals, t0)
+        r0, c0 = self.residual(q, mu, cur)
+        out = self._follow(q, mu, lambda t: _Load(cur, 1.0, ((1.0 - t) * r0, (1.0 - t) * c0)), cur, 1.0, t0)
+        return dataclasses.replace(out, newton=out.newton + evals)
+
+    def _follow(self, q: F64, mu: F64, load_at: Callable[[float], _Load], cur: F64, first_step: float,
+                t0: float) -> StaticResult:
+        """Follow the equilibria of ``load_at(t)`` from ``(q, mu)`` (one of ``load_at(0)``'s) to
+        ``t = 1`` in adaptive steps."""
         lam, step, steps, newton, ok = 0.0, first_step, 0, 0, True
         lu: spla.SuperLU | None = None
         last: tuple[float, F64, F64] | None = None  # the previous path point, for a secant predictor
         while lam < 1.0 and step >= MIN_STEP:
             t = min(1.0, lam + step)
-            loads = (cur0 + t * (cur - cur0), w0 + t * (1.0 - w0))
+            load = load_at(t)
             qp, mup = q, mu
             if last is not None:  # predict along the secant of the last two path points
                 f = (t - lam) / (lam - last[0])
                 qp, mup = q + f * (q - last[1]), mu + f * (mu - last[2])
-            q1, mu1, ok, its, tangents, lu1 = self._newton(qp, mup, *loads, lu, chord=True)  # the cheap try
+            q1, mu1, ok, its, tangents, lu1 = self._newton(qp, mup, load, lu, chord=True)  # the cheap try
             newton += its
             if not ok:  # full Newton from the last point (the predictor can overshoot a bend of the path)
-                q1, mu1, ok, its, tangents, lu1 = self._newton(q, mu, *loads, None, chord=False)
+                q1, mu1, ok, its, tangents, lu1 = self._newton(q, mu, load, None, chord=False)
                 newton += its
             if ok:
                 last = (lam, q, mu)
@@ -324,11 +412,111 @@ class FineStatics:
             else:
                 step /= 2
                 lu = None
-        done = lam >= 1.0
+        return self._result(q, mu, cur, lam >= 1.0, steps, newton, t0)
+
+    def _result(self, q: F64, mu: F64, cur: F64, done: bool, steps: int, newton: int, t0: float) -> StaticResult:
         r, _ = self.residual(q, mu, cur)
         neg = self.negative_eigenvalues(q, mu, cur)
         return StaticResult(self.node_z_mm(q), q, mu, cur.copy(), done, float(np.abs(r).max()), neg, steps, newton,
                             time.perf_counter() - t0)
+
+
+@dataclass(frozen=True)
+class _Load:
+    """The loads of a path point: beam currents (mA), the weight's factor, and a constant residual
+    (force, constraint) taken off the equations (a homotopy's; None: none)."""
+
+    current_ma: F64
+    weight: float
+    offset: tuple[F64, F64] | None = None
+
+
+# --- between resolutions -------------------------------------------------------------------------
+
+def rod_parameter(rod: RodPiece) -> F64:
+    """Each point's place along ``rod``: the rank of its beam within the rod plus the point's arc
+    fraction within that beam, the same point of the same centre line at every resolution (a
+    node shared by two beams is the first's 1 and the next's 0)."""
+    beams = list(dict.fromkeys(rod.beam.tolist()))  # in order of appearance
+    rank = np.array([beams.index(b) for b in rod.beam.tolist()], dtype=float)
+    return rank + rod.frac
+
+
+def _transport(a: F64, b: F64) -> Rotation:
+    """The smallest rotations taking the unit vectors ``a`` (n, 3) onto ``b`` (parallel transport)."""
+    axis = np.cross(a, b)
+    sin = np.linalg.norm(axis, axis=1)
+    angle = np.arctan2(sin, np.einsum("ij,ij->i", a, b))
+    unit = np.divide(axis, sin[:, None], out=np.zeros_like(axis), where=sin[:, None] > 1e-300)
+    return Rotation.from_rotvec(unit * angle[:, None])
+
+
+def _unit(v: F64) -> F64:
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def edge_rotations(rest: F64, moved: F64, twist: F64) -> Rotation:
+    """Each edge's rotation from its rest frame to its material frame now: the twist (rad) about
+    the edge's present direction after the parallel transport of its rest direction onto it (the
+    hinge angle is the material frame's turn from that of the reference frame, transported from
+    the rest; the rods' ``plastic`` frames are held at the rest shape's)."""
+    t0, t = _unit(np.diff(rest, axis=0)), _unit(np.diff(moved, axis=0))
+    return Rotation.from_rotvec(t * twist[:, None]) * _transport(t0, t)
+
+
+def _rod_transfer(p_old: F64, rest_old: F64, moved_old: F64, twist_old: F64, p_new: F64,
+                  rest_new: F64) -> tuple[F64, F64]:
+    """One rod's vertex positions and edge twists at the points ``p_new`` (:func:`rod_parameter`)
+    of the rest shape ``rest_new``, from another resolution's state: the material rotations of the
+    old edges, interpolated along the rod (spherically, between edge middles), carry the new rest
+    shape's pieces rigidly from the old vertices on either side, blended linearly between them."""
+    rot = edge_rotations(rest_old, moved_old, twist_old)
+    mid_old = 0.5 * (p_old[1:] + p_old[:-1])
+    slerp = Slerp(mid_old, rot)
+
+    def at(p: F64) -> Rotation:
+        return slerp(np.clip(p, mid_old[0], mid_old[-1]))
+
+    k = np.clip(np.searchsorted(p_old, p_new, side="right") - 1, 0, len(p_old) - 2)
+    w = ((p_new - p_old[k]) / (p_old[k + 1] - p_old[k]))[:, None]
+    ahead = moved_old[k] + at(0.5 * (p_old[k] + p_new)).apply(rest_new - rest_old[k])
+    behind = moved_old[k + 1] + at(0.5 * (p_new + p_old[k + 1])).apply(rest_new - rest_old[k + 1])
+    x = (1.0 - w) * ahead + w * behind
+    # each new edge's twist: its interpolated rotation, turned to the edge's direction as built,
+    # less the parallel transport of its rest direction onto it: a turn about the rest direction
+    t0, t = _unit(np.diff(rest_new, axis=0)), _unit(np.diff(x, axis=0))
+    r = at(0.5 * (p_new[1:] + p_new[:-1]))
+    r = _transport(r.apply(t0), t) * r
+    turn = (_transport(t0, t).inv() * r).as_rotvec()
+    return x, np.einsum("ij,ij->i", turn, t0)
+
+
+def transfer(src: FineStatics, q: F64, dst: FineStatics) -> F64:
+    """``dst``'s coordinates of the state ``q`` of ``src``, a model of the same rods at another
+    resolution (:func:`_rod_transfer` per rod). Not an equilibrium of ``dst``;
+    :meth:`FineStatics.solve_near` finds the one next to it."""
+    src._eval(q)
+    moved = dict(zip((r.name for r in src.fine.rods), src.fine.vertex_positions(), strict=True))
+    old = {r.name: (r, x0) for r, x0 in zip(src.fine.rods, src.rest_shapes, strict=True)}
+    if set(old) != {r.name for r in dst.fine.rods}:
+        raise ValueError("transfer: the two models do not have the same rods")
+    out = dst.q_rest.copy()
+    m = dst.fine.model
+    index = {int(b): i for i, b in enumerate(dst._vbody)}
+    for rod, rest in zip(dst.fine.rods, dst.rest_shapes, strict=True):
+        rod_old, rest_old = old[rod.name]
+        twist_old = np.zeros(len(rest_old) - 1)  # a clamped edge has no twist
+        sel = (src.dof_rod == rod.name) & (src.dof_kind == 3)
+        twist_old[np.floor(src.dof_pos[sel]).astype(np.int64)] = q[sel]
+        x, twist = _rod_transfer(rod_parameter(rod_old), rest_old, moved[rod.name], twist_old, rod_parameter(rod),
+                                 rest)
+        for j in range(len(rod.points)):
+            b = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"{rod.name}_{j}")
+            if (i := index.get(b)) is not None:
+                out[dst._vdof[i]] = np.linalg.solve(dst._vrot[i], x[j] - dst._vrest[i])
+        sel = np.flatnonzero((dst.dof_rod == rod.name) & (dst.dof_kind == 3))
+        out[sel] = twist[np.floor(dst.dof_pos[sel]).astype(np.int64)]
+    return out
 
 
 # --- reference data ------------------------------------------------------------------------------
