@@ -8,12 +8,18 @@ first and last two points). Rows and columns are tied at every crossing by a ``c
 constraint between the vertex of the row and the vertex of the column that sit on the node.
 The row's node vertex bodies are the node bodies (markers attach there).
 
+The rods' points are resampled from a centre-line polygon much finer than the rods
+(``ARC_CHORD_PER_EDGE``), written with 12 decimals, and no vertex is left bent by less than
+MuJoCo's straight threshold (``straighten_slight_bends``): so the rest shape is at rest at every
+resolution (tested down to ds 0.0125 mm).
+
 A cut beam splits its rod in two at the beam's middle (both halves stay clamped at their other
 ends); an added mass is added to the vertex body nearest its position (with gravity on).
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import mujoco
@@ -54,6 +60,18 @@ def _chains(sample: Sample) -> list[tuple[str, list[int]]]:
     return list(chains.items())
 
 
+#: the polygon that stands for the serpentine's arcs before the rods are resampled from it has
+#: chords of at most this fraction of the rods' edge length (a coarser one, 24 chords a turn, put
+#: a rod of ds 0.0125 mm on straight chords with its bending concentrated in their corners)
+ARC_CHORD_PER_EDGE = 1.0 / 32.0
+
+
+def arc_points(sample: Sample, ds_mm: float) -> int:
+    """Points of a semicircle of the serpentine's centre-line polygon for rods of edge ``ds_mm``."""
+    chord = ARC_CHORD_PER_EDGE * ds_mm
+    return max(24, 2 * math.ceil(math.pi * sample.serpentine.turn_radius_mm / chord / 2))
+
+
 def rod_pieces(sample: Sample, ds_mm: float, cut: tuple[str, ...] = ()) -> list[RodPiece]:
     """Continuous rods for rows and columns, split in the middle of every cut beam."""
     out: list[RodPiece] = []
@@ -65,7 +83,7 @@ def rod_pieces(sample: Sample, ds_mm: float, cut: tuple[str, ...] = ()) -> list[
         start_pinned = True
         for bi in beams:
             beam = sample.beams[bi]
-            line = serpentine_centerline(sample.serpentine, beam_length_mm(beam))
+            line = serpentine_centerline(sample.serpentine, beam_length_mm(beam), arc_pts=arc_points(sample, ds_mm))
             local = resample(line, ds_mm)
             xy = to_sample_frame(beam, local)
             f = np.linspace(0.0, 1.0, len(xy))
@@ -87,9 +105,43 @@ def rod_pieces(sample: Sample, ds_mm: float, cut: tuple[str, ...] = ()) -> list[
     return out
 
 
+#: MuJoCo treats a rod vertex bent by less than this in ``qpos0`` as straight (rad; XML reference,
+#: 1D flex bending)
+STRAIGHT_BELOW_RAD = 1e-4
+
+
+def _bends(xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Each point's turn (rad; 0 at the ends) of a planar polyline (atan2: exact near 0)."""
+    e = np.diff(xy[:, :2], axis=0)
+    cross = e[:-1, 0] * e[1:, 1] - e[:-1, 1] * e[1:, 0]
+    return np.r_[0.0, np.abs(np.arctan2(cross, np.einsum("ij,ij->i", e[:-1], e[1:]))), 0.0]
+
+
+def straighten_slight_bends(xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The points with every vertex that is bent by less than ``STRAIGHT_BELOW_RAD`` made straight.
+
+    Such a vertex is where a straight piece begins just past an arc's end: its edge towards the
+    arc runs almost along the straight. MuJoCo takes it as straight and holds it bent with the
+    ribbon's in-plane stiffness, so the rest shape would not be at rest (1.8 mN at ds 0.025 mm on
+    the 2x2). The neighbour on the arc side, which lies next to the arc's end, is moved onto the
+    straight line (by the arc's sagitta over that short stretch, ~20 nm); it stays well bent."""
+    out = np.array(xy, dtype=float)
+    bends = _bends(out)
+    for i in np.flatnonzero((bends > 1e-12) & (bends < 1.2 * STRAIGHT_BELOW_RAD)):
+        if 1 <= i < len(out) - 1 and bends[i + 1] <= 1e-12:  # the straight runs ahead
+            a, b, j = out[i + 1], out[i], i - 1
+        elif 1 <= i < len(out) - 1 and bends[i - 1] <= 1e-12:  # behind
+            a, b, j = out[i - 1], out[i], i + 1
+        else:
+            continue
+        d = (b - a) / np.linalg.norm(b - a)
+        out[j] = a + d * float(np.dot(out[j] - a, d))
+    return out
+
+
 def _piece(name: str, pts: list[NDArray[np.float64]], bidx: list[NDArray[np.int64]],
            frac: list[NDArray[np.float64]], p0: bool, p1: bool) -> RodPiece:
-    xy = np.concatenate(pts)
+    xy = straighten_slight_bends(np.concatenate(pts))
     return RodPiece(name, np.c_[xy, np.zeros(len(xy))], np.concatenate(bidx), np.concatenate(frac), p0, p1)
 
 
@@ -140,7 +192,7 @@ def device_xml(sample: Sample, ds_mm: float = 0.2, cut: tuple[str, ...] = (), ti
         parts.append(f'<body name="{rod.name}_frame" quat="{" ".join(f"{v:.12g}" for v in quat)}">')
         parts.append(
             f'<flexcomp name="{rod.name}" type="direct" dim="1" rgba="0.85 0.6 0.2 1" mass="{mass:.9g}" '
-            f'point="{" ".join(f"{v:.6f}" for v in local.ravel())}" '
+            f'point="{" ".join(f"{v:.12f}" for v in local.ravel())}" '
             f'element="{" ".join(f"{i} {i + 1}" for i in range(n - 1))}">'
             '<edge equality="true"/>'
             f'<elasticity young="{pi.young_gpa * 1e6:.9g}" poisson="{pi.poisson}" section="box" '
