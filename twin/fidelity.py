@@ -330,13 +330,25 @@ def main(argv: list[str] | None = None) -> int:
                  "corot_0.175mm_mm": small[i],
                  **{f"fine_static_ds{e['ds_mm']:g}_mm": c["node_dz_mm"]
                     for e in static["single_beam"] for c in e["cases"] if c["current_ma"] == i}} for i in currents]
-            for entry in static.get("mesh", []):
-                sv = [c["volts"] for c in entry["cases"]]
-                out.setdefault("mesh_static", []).extend(
+            cases = [e for e in static.get("mesh", []) if "cases" in e]
+            if cases:
+                sv = [c["volts"] for c in cases[0]["cases"]]
+                corot_cases = fast_mesh(cases[0]["sample"], sv, piece_mm=args.piece_mm)
+                out["mesh_static"] = [
                     {"ds_mm": entry["ds_mm"], "volts": v, "fine_static_mm": c["node_dz_mm"],
                      f"corot_{args.piece_mm:g}mm_mm": f.tolist()}
-                    for v, c, f in zip(sv, entry["cases"], fast_mesh(entry["sample"], sv, piece_mm=args.piece_mm),
-                                       strict=True))
+                    for entry in cases for v, c, f in zip(sv, entry["cases"], corot_cases, strict=True)]
+            corot_ends: dict[tuple[tuple[float, ...], int], dict[str, NDArray[np.float64]]] = {}
+            for entry in static.get("mesh", []):
+                for check in entry.get("paths", []):
+                    path = (tuple(check["target_volts"]), check["via_index"])
+                    if path not in corot_ends:
+                        corot_ends[path] = corot_paths(
+                            PathSpec(entry["sample"], path[0], check["via_seed"], path[1], 1), args.piece_mm)
+                    out.setdefault("load_paths_static_2x2", []).append(
+                        {"ds_mm": entry["ds_mm"], "target_volts": check["target_volts"], "via_index": path[1],
+                         **{k: {"fine_static_mm": check[k]["node_dz_mm"], "corot_mm": corot_ends[path][k].tolist()}
+                            for k in ("via", "via_step", "direct")}})
         out["corot_path_spread_2x2_taut"] = path_spread(mesh["sample"], vs[1], piece_mm=args.piece_mm)
         out["corot_response_curve_2x2"] = response_curve(mesh["sample"], piece_mm=args.piece_mm)
         out["corot_path_spread_2x2_slack"] = path_spread(mesh["sample"], list(SLACK_DRIVE_2X2), piece_mm=args.piece_mm)
@@ -384,6 +396,15 @@ def main(argv: list[str] | None = None) -> int:
             if k in check and (k != "via_ramp" or check["ramp_steps"] > 1):
                 fine, corot = np.round(check[k]["fine_mm"], 3), np.round(check[k]["corot_mm"], 3)
                 print(f"  {k.replace('_', ' ')}: fine {fine}  corot {corot}")
+    for row in out.get("mesh_static", []):
+        print(f"2x2 {row['volts']}: static fine rods at ds {row['ds_mm']:g} mm {np.round(row['fine_static_mm'], 3)}"
+              + "".join(f"  {k} {np.round(v, 3)}" for k, v in row.items() if k.startswith("corot")))
+    for row in out.get("load_paths_static_2x2", []):
+        print(f"2x2 load paths to {row['target_volts']} via random drive {row['via_index']}, static fine rods at ds "
+              f"{row['ds_mm']:g} mm:")
+        for k in ("via", "via_step", "direct"):
+            print(f"  {k.replace('_', ' ')}: fine {np.round(row[k]['fine_static_mm'], 3)}  "
+                  f"corot {np.round(row[k]['corot_mm'], 3)}")
     for name, f in out.get("first_modes", {}).items():
         print(f"{name} flat, unloaded: first mode of the linear frame mesh {f['linear_ds0.1_hz']:.2f} Hz (ds 0.1 mm), "
               f"{f['linear_ds0.05_hz']:.2f} Hz (ds 0.05 mm); corot {f['corot_hz']:.2f} Hz, superelements "

@@ -11,7 +11,7 @@ and the equations are
 
 with ``qfrc_passive`` MuJoCo's elastic rod forces (its discrete elastic rods: bending, twist, box
 section), ``Q_load`` the follower Lorentz forces on the current edges and the weight of the true
-mass (the same ``FineModel._apply_forces`` as the time-stepped settle), and ``c`` / ``J`` the
+mass (the same ``FineModel.apply_forces`` as the time-stepped settle), and ``c`` / ``J`` the
 equality constraints' violation and Jacobian (``efc_pos`` / ``efc_J``). Nothing of the physics is
 ours: MuJoCo evaluates every force; only the way to the equilibrium changes. The constraints hold
 exactly here (the time-stepped model's soft edges stretch by up to ~0.1%), and no mass scaling is
@@ -31,8 +31,17 @@ double after a quick convergence and halve after a failed one. Each answer's sta
 inertia of the regularised KKT matrix (negative pivots of its LDL' less the constraint count: the
 reduced Hessian's negative eigenvalues, by Sylvester's law and the Schur complement).
 
+Finer rods are reached by **nested refinement** (:func:`refine`): the load path is followed on
+coarse rods, and each answer is carried onto the next finer rods (:func:`transfer`: every edge's
+material rotation, from its direction and its twist hinge, interpolated spherically along the rod
+and applied to the finer rest shape's pieces) and solved there (:meth:`FineStatics.solve_near`:
+pseudo-transient continuation takes out the transferred state's stiff errors, then a Newton
+homotopy). A refined answer is the finer rods' own load-path answer (tested), in seconds to
+minutes where the finer rods' own path took up to 17 min a current.
+
 ``python -m twin.reference_static --out tests/data/fine_static.json`` makes the refinement study
-the tests read (one beam at ds 0.2 ... 0.0125 mm, the 2x2 mesh at 0.1 mm; ~1 h on 2 cores).
+the tests read (one beam at ds 0.2 ... 0.0125 mm, the 2x2 mesh's cases at 0.2 ... 0.0125 mm and
+its load-path checks at 0.1 ... 0.025 mm).
 
 Units: mm, mN, mA (MuJoCo's mm-mg-ms model).
 """
@@ -40,6 +49,7 @@ Units: mm, mN, mA (MuJoCo's mm-mg-ms model).
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import re
 import time
 from collections.abc import Callable
@@ -342,7 +352,7 @@ class FineStatics:
         gone. Returns the state, whether it converged (``STEP_TOL``, ``CONSTRAINT_TOL``) and the
         force evaluations it took."""
         nv = len(q)
-        scale = sp.diags(np.where(self.dof_kind < 3, 1.0, 0.01))
+        scale = self._relax_scale()
         lam = RELAX_STIFFNESS
         r, c = self.residual(q, mu, current_ma)
         norm, evals = float(np.abs(r).max()), 1
@@ -369,6 +379,9 @@ class FineStatics:
             if size < STEP_TOL and float(np.abs(c).max()) < CONSTRAINT_TOL:
                 return q, mu, True, evals
         return q, mu, False, evals
+
+    def _relax_scale(self) -> sp.dia_matrix:
+        return sp.diags(np.where(self.dof_kind < 3, 1.0, 0.01))
 
     def solve_near(self, q0: F64, current_ma: F64) -> StaticResult:
         """The equilibrium under ``current_ma`` (and the weight) next to ``q0``, a state that is
@@ -524,57 +537,133 @@ def transfer(src: FineStatics, q: F64, dst: FineStatics) -> F64:
 #: the fine rods' default resolution for equilibria (mm): halving it changes the beam's answer by
 #: at most 1.2% up to 27.5 mA (the twin issue asks < 2%; tests/data/fine_static.json)
 DEFAULT_DS_MM = 0.025
-#: the rod edge lengths of the static beam reference (mm), coarsest first: down to half the default
+#: the rod edge lengths of the static beam reference (mm), coarsest first, down to half the
+#: default: its load path is followed at the first, and every answer refined onto the others in
+#: turn (:func:`refine`; ~5 min in all; 0.00625 mm takes 6-23 min a current)
 BEAM_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
-#: the static 2x2 mesh reference's (~5 min a case at 0.1 mm; finer ones take hours)
-MESH_DS_MM: tuple[float, ...] = (0.1,)
+#: the static 2x2 mesh reference's: its load paths are followed at the first (~3 min a path), and
+#: every answer is refined onto the others in turn (:func:`refine`, 0.5-2 min each)
+MESH_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
+#: the load-path checks' (down to the default resolution; paths at 0.1 mm, ~8 min each)
+PATHS_DS_MM: tuple[float, ...] = (0.1, 0.05, 0.025)
+#: the load-path checks of the time-stepped reference (``tests/data/fine_paths_2x2.json``):
+#: (target volts, the index of the random drive of ``default_rng(0)`` the via path starts from)
+MESH_PATHS: tuple[tuple[tuple[float, ...], int], ...] = (
+    ((3.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0), 2),
+    ((2.0, 2.0, 0.0, 0.0, 0.0, 0.0, 2.0, 2.0), 5),
+    ((2.0, 2.0, 0.0, 0.0, 0.0, 0.0, 2.0, 2.0), 2),
+)
 
 
-def beam_cases(ds_mm: float, currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5)) -> dict[str, object]:
+def refine(models: list[FineStatics], first: StaticResult, current_ma: F64) -> list[StaticResult]:
+    """``first`` (an answer of ``models[0]``) and its refinements onto each of ``models[1:]`` in
+    turn (:func:`transfer`, then :meth:`FineStatics.solve_near` from there)."""
+    out = [first]
+    for src, dst in itertools.pairwise(models):
+        out.append(dst.solve_near(transfer(src, out[-1].q, dst), current_ma))
+    return out
+
+
+def beam_cases(ds_mm: tuple[float, ...],
+               currents_ma: tuple[float, ...] = (0.05, 0.5, 5.0, 27.5)) -> list[dict[str, object]]:
     """Static equilibria of one beam of the ``1x8-beams`` preset (row 3, no gravity; the fine
-    reference's single-beam case) under several currents, each solved from the previous one."""
+    reference's single-beam case) under several currents, each solved from the previous one at
+    the first resolution of ``ds_mm`` and refined onto the others in turn: one entry per
+    resolution."""
     from twin.actuation.field import FieldSpec
     from twin.fidelity import beam_currents_for
     from twin.reference import FineSettings
     from twin.samples import get_sample
 
     sample = get_sample("1x8-beams")
-    settings = FineSettings(ds_mm=ds_mm, gravity=False, mass_scale=1.0)
-    statics = FineStatics(FineModel(sample, FieldSpec(), settings, only_chains=("row3",)))
-    k = statics.fine.nodes.index(sample.node_names.index("n3_0"))
-    cases, last = [], None
+    models = [FineStatics(FineModel(sample, FieldSpec(), FineSettings(ds_mm=ds, gravity=False, mass_scale=1.0),
+                                    only_chains=("row3",))) for ds in ds_mm]
+    k = models[0].fine.nodes.index(sample.node_names.index("n3_0"))
+    cases: list[list[dict[str, object]]] = [[] for _ in ds_mm]
+    last = None
     for i in currents_ma:
-        last = statics.solve(beam_currents_for(sample, "row3", i), start=last)
-        cases.append(_case({"current_ma": i}, last, float(last.node_z_mm[k])))
-        print(f"ds {ds_mm} mm, {i} mA: {last.node_z_mm[k]:.5f} mm ({last.load_steps} load steps, "
-              f"{last.newton} Newton iterations, {last.wall_s:.0f} s)", flush=True)
-    return {"sample": "1x8-beams", "chain": "row3", "node": "n3_0", "ds_mm": ds_mm, "dofs": statics.fine.model.nv,
-            "constraints": statics.ne, "cases": cases}
+        cur = beam_currents_for(sample, "row3", i)
+        last = models[0].solve(cur, start=last)
+        for ds, r, out in zip(ds_mm, refine(models, last, cur), cases, strict=True):
+            out.append(_case({"current_ma": i}, r, float(r.node_z_mm[k])))
+            print(f"ds {ds} mm, {i} mA: {r.node_z_mm[k]:.5f} mm ({r.load_steps} load steps, "
+                  f"{r.newton} Newton iterations, {r.wall_s:.0f} s)", flush=True)
+    return [{"sample": "1x8-beams", "chain": "row3", "node": "n3_0", "ds_mm": ds, "path_ds_mm": ds_mm[0],
+             "dofs": m.fine.model.nv, "constraints": m.ne, "cases": c} for ds, m, c in zip(ds_mm, models, cases,
+                                                                                           strict=True)]
 
 
-def mesh_cases(ds_mm: float, volts: tuple[tuple[float, ...], ...] | None = None,
-               sample_name: str = "2x2-nonlinear") -> dict[str, object]:
-    """Static equilibria of a whole mesh (gravity on): the 0 V state from the rest shape, then each
-    voltage vector from the 0 V state; node heights relative to the 0 V state (mm)."""
+def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
+               sample_name: str = "2x2-nonlinear") -> list[dict[str, object]]:
+    """Static equilibria of a whole mesh (gravity on), followed along their load paths at the
+    first resolution of ``ds_mm`` and refined onto the others in turn; node heights relative to
+    the 0 V state of the same resolution (mm). One entry per resolution, with ``what``:
+
+    - ``cases``: each of ``twin.reference.MESH_VOLTS_2X2`` from the 0 V state;
+    - ``paths``: the load-path checks (``MESH_PATHS``): the random via drive from the 0 V
+      state (``via``), the target from there (``via_step``; quasi-statically, so it is also the
+      slow ramp's end) and from the 0 V state (``direct``).
+    """
     from twin.actuation.field import FieldSpec
-    from twin.actuation.network import build_network
+    from twin.fidelity import PathSpec
     from twin.reference import MESH_VOLTS_2X2, FineSettings
     from twin.samples import get_sample
 
     sample = get_sample(sample_name)
-    net = build_network(sample)
-    statics = FineStatics(FineModel(sample, FieldSpec(), FineSettings(ds_mm=ds_mm, mass_scale=1.0)))
-    base = statics.solve(np.zeros(len(sample.beams)))
-    print(f"{sample_name} ds {ds_mm} mm, 0 V: {np.round(base.node_z_mm, 4)} ({base.wall_s:.0f} s)", flush=True)
-    cases = []
-    for v in MESH_VOLTS_2X2 if volts is None else volts:
-        r = statics.solve(net.current_matrix @ np.asarray(v, dtype=float), start=base)
-        dz = r.node_z_mm - base.node_z_mm
-        cases.append(_case({"volts": list(v)}, r, dz.tolist()))
-        print(f"{sample_name} ds {ds_mm} mm, {list(v)}: {np.round(dz, 4)} ({r.load_steps} load steps, "
-              f"{r.newton} Newton iterations, {r.wall_s:.0f} s)", flush=True)
-    return {"sample": sample_name, "ds_mm": ds_mm, "dofs": statics.fine.model.nv, "constraints": statics.ne,
-            "base_z_mm": base.node_z_mm.tolist(), "base": _case({}, base, None), "cases": cases}
+    models = [FineStatics(FineModel(sample, FieldSpec(), FineSettings(ds_mm=ds, mass_scale=1.0))) for ds in ds_mm]
+    zero = np.zeros(len(sample.beams))
+    base = models[0].solve(zero)
+    bases = refine(models, base, zero)
+    for ds, b in zip(ds_mm, bases, strict=True):
+        print(f"{sample_name} ds {ds} mm, 0 V: {np.round(b.node_z_mm, 5)} ({b.wall_s:.0f} s)", flush=True)
+    entries: list[dict[str, object]] = [
+        {"sample": sample_name, "ds_mm": ds, "path_ds_mm": ds_mm[0], "dofs": m.fine.model.nv, "constraints": m.ne,
+         "base_z_mm": b.node_z_mm.tolist(), "base": _case({}, b, None)}
+        for ds, m, b in zip(ds_mm, models, bases, strict=True)]
+
+    def solved(label: str, cur: F64, start: StaticResult) -> list[StaticResult]:
+        rs = refine(models, models[0].solve(cur, start=start), cur)
+        for ds, r, b in zip(ds_mm, rs, bases, strict=True):
+            print(f"{sample_name} ds {ds} mm, {label}: {np.round(r.node_z_mm - b.node_z_mm, 5)} "
+                  f"({r.negative_eigenvalues} negative eigenvalues, {r.load_steps} load steps, "
+                  f"{r.newton} Newton iterations, {r.wall_s:.0f} s)", flush=True)
+        return rs
+
+    def record(head: dict[str, object], rs: list[StaticResult]) -> list[dict[str, object]]:
+        return [_case(head, r, (r.node_z_mm - b.node_z_mm).tolist()) for r, b in zip(rs, bases, strict=True)]
+
+    if what == "cases":
+        from twin.actuation.network import build_network
+
+        net = build_network(sample)
+        per_ds: list[list[dict[str, object]]] = [[] for _ in ds_mm]
+        for v in MESH_VOLTS_2X2:
+            rs = solved(str(list(v)), net.current_matrix @ np.asarray(v, dtype=float), base)
+            for listed, case in zip(per_ds, record({"volts": list(v)}, rs), strict=True):
+                listed.append(case)
+        for e, done_cases in zip(entries, per_ds, strict=True):
+            e["cases"] = done_cases
+    elif what == "paths":
+        checks: list[list[dict[str, object]]] = [[] for _ in ds_mm]
+        vias: dict[int, tuple[list[float], list[StaticResult]]] = {}
+        directs: dict[tuple[float, ...], list[StaticResult]] = {}
+        for target, index in MESH_PATHS:
+            spec = PathSpec(sample_name, target, 0, index, 1)
+            via_v, i_via, i_target, _ = spec.currents()
+            if index not in vias:
+                vias[index] = (via_v.tolist(), solved(f"random drive {index}", i_via, base))
+            via_step = solved(f"{list(target)} from random drive {index}", i_target, vias[index][1][0])
+            if target not in directs:
+                directs[target] = solved(f"{list(target)}", i_target, base)
+            head = {"target_volts": list(target), "via_seed": 0, "via_index": index, "via_volts": vias[index][0]}
+            for check, at_via, at_step, at_direct in zip(checks, record({}, vias[index][1]), record({}, via_step),
+                                                         record({}, directs[target]), strict=True):
+                check.append({**head, "via": at_via, "via_step": at_step, "direct": at_direct})
+        for e, done in zip(entries, checks, strict=True):
+            e["paths"] = done
+    else:
+        raise ValueError(f"mesh_cases: what is 'cases' or 'paths', got {what!r}")
+    return entries
 
 
 def _case(head: dict[str, object], r: StaticResult, dz: object) -> dict[str, object]:
@@ -593,10 +682,12 @@ def main(argv: list[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m twin.reference_static", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--what", choices=("beam", "mesh", "all"), default="all")
+    p.add_argument("--what", choices=("beam", "mesh", "paths", "all"), default="all",
+                   help="beam: one beam; mesh: the 2x2 under MESH_VOLTS_2X2; paths: the 2x2's load-path checks")
     p.add_argument("--ds", type=float, nargs="+", default=None,
-                   help=f"rod edge lengths (mm; default: beam {' '.join(map(str, BEAM_DS_MM))}, "
-                        f"mesh {' '.join(map(str, MESH_DS_MM))})")
+                   help=f"rod edge lengths (mm), the first for the load paths, the others refined from it in "
+                        f"turn (default: beam {' '.join(map(str, BEAM_DS_MM))}, "
+                        f"mesh {' '.join(map(str, MESH_DS_MM))}, paths {' '.join(map(str, PATHS_DS_MM))})")
     p.add_argument("--append", action="store_true",
                    help="add to (or replace resolutions in) an existing --out file instead of starting anew")
     args = p.parse_args(argv)
@@ -606,12 +697,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.append and args.out.exists():
         data = json.loads(args.out.read_text())
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    jobs = ([("single_beam", beam_cases, ds) for ds in (args.ds or BEAM_DS_MM)] if args.what != "mesh" else []) + \
-        ([("mesh", mesh_cases, ds) for ds in (args.ds or MESH_DS_MM)] if args.what != "beam" else [])
-    for key, run, ds in jobs:
-        entries = [e for e in data.get(key, []) if e["ds_mm"] != ds]  # a resolution run again replaces its entry
-        data[key] = sorted([*entries, run(ds)], key=lambda e: -float(e["ds_mm"]))  # type: ignore[arg-type]
-        args.out.write_text(json.dumps(data, indent=1))  # after every resolution: a long run keeps its parts
+    jobs: list[tuple[str, Callable[..., list[dict[str, object]]], tuple[object, ...]]] = []
+    if args.what in ("beam", "all"):
+        jobs.append(("single_beam", beam_cases, (tuple(args.ds or BEAM_DS_MM),)))
+    for what, chain in (("mesh", MESH_DS_MM), ("paths", PATHS_DS_MM)):
+        if args.what in (what, "all"):
+            jobs.append(("mesh", mesh_cases, (tuple(args.ds or chain), "cases" if what == "mesh" else what)))
+    for key, run, run_args in jobs:
+        entries = {float(e["ds_mm"]): e for e in data.get(key, [])}  # type: ignore[arg-type]
+        for new in run(*run_args):  # a resolution run again: its new parts replace the old ones
+            ds = float(new["ds_mm"])  # type: ignore[arg-type]
+            entries[ds] = {**entries.get(ds, {}), **new}
+        data[key] = [entries[ds] for ds in sorted(entries, reverse=True)]
+        args.out.write_text(json.dumps(data, indent=1))  # after every job: a long run keeps its parts
     print(f"wrote {args.out}")
     return 0
 
