@@ -77,17 +77,17 @@ def _static_beam() -> dict[float, dict[float, float]]:
 def test_the_fine_beam_refines_by_less_than_2_percent_at_the_default_resolution():
     """The twin issue's "mesh refinement changes the fine serpentine result by < 2% at the default
     resolution": the static solve at ds 0.025 mm against 0.0125 mm, at every current (README:
-    0.1-1.2%); and the refinement converges: each halving of ds changes the answer by less than
+    FIGURE), and the refinement converges: each halving of ds changes the answer by less than
     0.6x the change of the one before, always in the same sense (the coarser rods are stiffer)."""
     ref = _static_beam()
     ds = sorted(ref, reverse=True)  # coarsest first
-    assert ds[-2:] == [DEFAULT_DS_MM, DEFAULT_DS_MM / 2]
+    assert DEFAULT_DS_MM in ds and DEFAULT_DS_MM / 2 in ds
     for i in ref[ds[-1]]:
         z = [ref[d][i] for d in ds]
         steps = np.diff(z)
         assert np.all(steps > 0), f"{i} mA: {z}"
         assert np.all(steps[1:] < 0.6 * steps[:-1]), f"{i} mA: {z}"
-        assert abs(z[-2] - z[-1]) < 0.02 * z[-1], f"{i} mA: {z}"
+        assert abs(ref[DEFAULT_DS_MM][i] - ref[DEFAULT_DS_MM / 2][i]) < 0.02 * ref[DEFAULT_DS_MM / 2][i], f"{i} mA: {z}"
 
 
 def test_the_corotational_beam_meets_the_converged_fine_rods():
@@ -122,27 +122,27 @@ def test_the_static_reference_reproduces_its_data():
     """``beam_cases`` at ds 0.1 mm (~1 min) gives the stored answers."""
     from twin.reference_static import beam_cases
 
-    again = {c["current_ma"]: c["node_dz_mm"] for c in beam_cases(0.1)["cases"]}  # type: ignore[union-attr]
+    again = {c["current_ma"]: c["node_dz_mm"] for c in beam_cases((0.1,))[0]["cases"]}  # type: ignore[union-attr]
     for i, z in _static_beam()[0.1].items():
         assert again[i] == pytest.approx(z, rel=1e-6), f"{i} mA"
 
 
 def test_the_static_2x2_agrees_with_the_time_stepped_one_and_the_corotational_model():
-    """The 2x2 mesh at ds 0.1 mm (gravity on, from the 0 V state): the static solve and the stored
-    time-stepped settles (tests/data/fine_reference_2x2.json) within 1.5% of the case's largest
-    displacement (0.9-1.0%), and the corotational model within the issue's 5% of the static
-    answers (4.4%; README, The 2x2 mesh)."""
+    """The 2x2 mesh at ds 0.1 mm (gravity on, from the 0 V state), where the static path ends in a
+    stable state: the static solve and the stored time-stepped settle
+    (tests/data/fine_reference_2x2.json) within 1.5% of the case's largest displacement, and the
+    corotational model within the issue's 5% of the static answer (3.7%; README, The 2x2 mesh)."""
     from twin.fidelity import fast_mesh
     from twin.statics.corot_solver import PIECE_MM
 
-    static = json.loads((DATA / "fine_static.json").read_text())["mesh"][0]
+    static = _static_mesh("cases")[0.1]
     stepped = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     assert static["ds_mm"] == stepped["settings"]["ds_mm"] == 0.1
-    assert all(c["converged"] and c["negative_eigenvalues"] == 0 for c in static["cases"])
+    cases = [c for c in static["cases"] if c["negative_eigenvalues"] == 0]
+    assert cases and all(c["converged"] for c in cases)
     by_volts = {tuple(c["volts"]): np.array(c["node_dz_mm"]) for c in stepped["cases"]}
-    volts = [c["volts"] for c in static["cases"]]
-    corot = fast_mesh(static["sample"], volts, piece_mm=PIECE_MM)
-    for case, c in zip(static["cases"], corot, strict=True):
+    corot = fast_mesh(static["sample"], [c["volts"] for c in cases], piece_mm=PIECE_MM)
+    for case, c in zip(cases, corot, strict=True):
         z = np.array(case["node_dz_mm"])
         scale = np.abs(z).max()
         assert np.abs(by_volts[tuple(case["volts"])] - z).max() < 0.015 * scale, case["volts"]
@@ -186,3 +186,111 @@ def test_a_coarse_answer_refined_is_the_finer_rods_own_answer(current_ma):
     assert near.node_z_mm[k] == pytest.approx(_static_beam()[0.2][current_ma], rel=1e-6)
     r, c = fine.residual(near.q, near.mu, cur)
     assert np.abs(r).max() < 1e-9 and np.abs(c).max() < 1e-10
+
+
+@pytest.mark.parametrize(("sample_name", "ds_mm", "chains"), [("2x2-nonlinear", 0.025, None),
+                                                              ("1x8-beams", 0.0125, ("row3",))])
+def test_the_fine_rods_rest_shape_is_at_rest_at_fine_resolutions(sample_name, ds_mm, chains):
+    """Unloaded and weightless, the compiled rods feel no force in their rest shape. Until
+    session 12 they did at fine resolutions (1.8 mN at ds 0.025 mm on the 2x2, 1.6 mN at 0.0125 mm
+    on the beam, 10 mN at 0.0125 mm on the 2x2): the vertex where a straight piece begins just
+    past an arc's end was bent by less than MuJoCo's 1e-4 rad, which MuJoCo takes for straight
+    (and the 24-chord arc polygon and the MJCF's 6 decimals added more such vertices)."""
+    s = get_sample(sample_name)
+    st = FineStatics(FineModel(s, FieldSpec(), FineSettings(ds_mm=ds_mm, mass_scale=1.0), only_chains=chains))
+    r, c = st.residual(st.q_rest, np.zeros(st.ne), np.zeros(len(s.beams)), weight=0.0)
+    assert np.abs(r).max() < 1e-6 and np.abs(c).max() < 1e-9
+
+
+def test_slight_bends_are_straightened_and_nothing_else_moves():
+    """``straighten_slight_bends`` on an arc (radius 0.3 mm) running into a straight, resampled so
+    that the first point past the arc's end is bent by less than MuJoCo's threshold: afterwards no
+    point is bent by less than it (but not at all), and the one point moved (the arc's last)
+    moved by less than 0.1 um."""
+    from twin.models.device import STRAIGHT_BELOW_RAD, _bends, straighten_slight_bends
+
+    r, ds = 0.3, 0.025
+    a = 0.001  # mm of the first straight edge that lie on the arc: a bend of ~a^2 / (2 r ds) = 7e-5 rad
+    phi = np.linspace(0.0, np.pi / 2, 2000)
+    arc = np.c_[r * np.sin(phi), r * (1 - np.cos(phi))]
+    dense = np.r_[arc, arc[-1] + np.c_[np.zeros(400), np.linspace(1e-3, 0.4, 400)]]
+    seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
+    s = np.r_[0.0, np.cumsum(seg)]
+    arc_end = np.pi / 2 * r
+    at = np.r_[np.arange(arc_end - a, 0, -ds)[::-1], np.arange(arc_end - a + ds, s[-1], ds)]
+    pts = np.c_[np.interp(at, s, dense[:, 0]), np.interp(at, s, dense[:, 1])]
+    before = _bends(pts)
+    assert np.any((before > 1e-12) & (before < STRAIGHT_BELOW_RAD))
+    out = straighten_slight_bends(pts)
+    after = _bends(out)
+    assert not np.any((after > 1e-12) & (after < STRAIGHT_BELOW_RAD))
+    moved = np.linalg.norm(out - pts, axis=1)
+    assert np.count_nonzero(moved) == 1 and moved.max() < 1e-4
+
+
+def _static_mesh(part: str) -> dict[float, dict]:
+    """The stored static 2x2 entries (by ds) that hold ``part`` (``cases`` or ``paths``)."""
+    return {e["ds_mm"]: e for e in json.loads((DATA / "fine_static.json").read_text())["mesh"] if part in e}
+
+
+def test_the_fine_2x2_refines_by_less_than_2_percent_at_the_default_resolution():
+    """The 2x2's three cases (paths from the 0 V state at ds 0.1 mm, refined to 0.0125 mm): every
+    answer converged, each halving of ds changes the node heights by less than 0.6x the change
+    before, and ds 0.025 -> 0.0125 mm by less than 2% of the largest displacement (README:
+    0.3-0.4%). The paths to the two symmetric drives end in saddles (2 negative eigenvalues) at
+    every resolution, the third case in a stable state."""
+    mesh = _static_mesh("cases")
+    ds = sorted(mesh, reverse=True)
+    assert DEFAULT_DS_MM in ds and DEFAULT_DS_MM / 2 in ds
+    for k in range(len(mesh[ds[0]]["cases"])):
+        cases = [mesh[d]["cases"][k] for d in ds]
+        assert all(c["converged"] for c in cases), cases[0]["volts"]
+        assert len({c["negative_eigenvalues"] for c in cases}) == 1  # one branch at every resolution
+        z = np.array([c["node_dz_mm"] for c in cases])
+        changes = np.abs(np.diff(z, axis=0)).max(axis=1)
+        assert np.all(changes[1:] < 0.6 * changes[:-1]), z
+        i = ds.index(DEFAULT_DS_MM)
+        assert np.abs(z[i] - z[i + 1]).max() < 0.02 * np.abs(z[-1]).max(), z
+    assert [c["negative_eigenvalues"] for c in mesh[ds[0]]["cases"]] == [2, 2, 0]
+
+
+def test_the_corotational_2x2_is_within_1_percent_of_the_converged_fine_rods():
+    """The twin issue's 5% on the 2x2, against the mesh-converged fine rods (ds 0.0125 mm) in
+    their stable state: the corotational model (0.7 mm pieces) within 0.21% of the largest
+    displacement (README); against the same rods at ds 0.1 mm it is 3.7% (their mesh error)."""
+    from twin.fidelity import fast_mesh
+    from twin.statics.corot_solver import PIECE_MM
+
+    mesh = _static_mesh("cases")
+    finest = [c for c in mesh[min(mesh)]["cases"] if c["negative_eigenvalues"] == 0]
+    assert finest
+    corot = fast_mesh("2x2-nonlinear", [c["volts"] for c in finest], piece_mm=PIECE_MM)
+    for case, c in zip(finest, corot, strict=True):
+        z = np.array(case["node_dz_mm"])
+        assert np.abs(c - z).max() < 0.01 * np.abs(z).max(), case["volts"]
+
+
+def test_the_corotational_2x2_follows_the_converged_fine_rods_along_the_load_paths():
+    """The load-path checks, statically (``--what paths``: quasi-static paths of the fine rods at
+    ds 0.1 mm, refined to the default 0.025 mm): under each random via drive, and at each target
+    reached from it and from the 0 V state, the corotational model's warm settles along the same
+    paths end within 1% of the fine rods' largest displacement wherever the fine end is stable
+    (0.13-0.87%), the slack drive's two ends 24% apart included (its path dependence is the
+    physics'); the fine rods' paths from the 0 V state to the taut drive end in a saddle."""
+    from twin.fidelity import PathSpec, corot_paths
+
+    checks = _static_mesh("paths")[DEFAULT_DS_MM]["paths"]
+    assert len(checks) == 3
+    compared = 0
+    for check in checks:
+        spec = PathSpec("2x2-nonlinear", tuple(check["target_volts"]), check["via_seed"], check["via_index"], 1)
+        corot = corot_paths(spec)
+        for key in ("via", "via_step", "direct"):
+            end = check[key]
+            assert end["converged"], (check["target_volts"], key)
+            if end["negative_eigenvalues"]:
+                continue
+            z = np.array(end["node_dz_mm"])
+            assert np.abs(corot[key] - z).max() < 0.01 * np.abs(z).max(), (check["target_volts"], key)
+            compared += 1
+    assert compared >= 7

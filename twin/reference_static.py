@@ -40,7 +40,7 @@ homotopy). A refined answer is the finer rods' own load-path answer (tested), in
 minutes where the finer rods' own path took up to 17 min a current.
 
 ``python -m twin.reference_static --out tests/data/fine_static.json`` makes the refinement study
-the tests read (one beam at ds 0.2 ... 0.0125 mm, the 2x2 mesh's cases at 0.2 ... 0.0125 mm and
+the tests read (one beam at ds 0.2 ... 0.0125 mm, the 2x2 mesh's cases at 0.1 ... 0.0125 mm and
 its load-path checks at 0.1 ... 0.025 mm).
 
 Units: mm, mN, mA (MuJoCo's mm-mg-ms model).
@@ -541,9 +541,9 @@ DEFAULT_DS_MM = 0.025
 #: default: its load path is followed at the first, and every answer refined onto the others in
 #: turn (:func:`refine`; ~5 min in all; 0.00625 mm takes 6-23 min a current)
 BEAM_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
-#: the static 2x2 mesh reference's: its load paths are followed at the first (~3 min a path), and
+#: the static 2x2 mesh reference's: its load paths are followed at the first (7-13 min a path), and
 #: every answer is refined onto the others in turn (:func:`refine`, 0.5-2 min each)
-MESH_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
+MESH_DS_MM: tuple[float, ...] = (0.1, 0.05, 0.025, 0.0125)
 #: the load-path checks' (down to the default resolution; paths at 0.1 mm, ~8 min each)
 PATHS_DS_MM: tuple[float, ...] = (0.1, 0.05, 0.025)
 #: the load-path checks of the time-stepped reference (``tests/data/fine_paths_2x2.json``):
@@ -617,8 +617,8 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
     for ds, b in zip(ds_mm, bases, strict=True):
         print(f"{sample_name} ds {ds} mm, 0 V: {np.round(b.node_z_mm, 5)} ({b.wall_s:.0f} s)", flush=True)
     entries: list[dict[str, object]] = [
-        {"sample": sample_name, "ds_mm": ds, "path_ds_mm": ds_mm[0], "dofs": m.fine.model.nv, "constraints": m.ne,
-         "base_z_mm": b.node_z_mm.tolist(), "base": _case({}, b, None)}
+        {"sample": sample_name, "ds_mm": ds, f"{what}_path_ds_mm": ds_mm[0], "dofs": m.fine.model.nv,
+         "constraints": m.ne, "base_z_mm": b.node_z_mm.tolist(), "base": _case({}, b, None)}
         for ds, m, b in zip(ds_mm, models, bases, strict=True)]
 
     def solved(label: str, cur: F64, start: StaticResult) -> list[StaticResult]:
