@@ -14,7 +14,9 @@ superelement model matches the finest reference within a few %; at large deflect
 one beam) it is much too stiff, while the corotational model follows the fine beam and comes
 within 5% of the fine 2x2 mesh on its three cases (3.6-4.9%; 4.7% and 5.7% at the load-path
 checks' two random drives). The 5% criteria of the twin issue that do not hold are kept as strict xfails,
-so that the day a model meets them the suite says so.
+so that the day a model meets them the suite says so. Those misses are against this data, the time-stepped
+rods at ds 0.1 mm (4% stiff on the 2x2, made before the rest-shape fix of session 12); against the
+mesh-converged static rods the corotational 2x2 is within 1% (tests/test_twin_reference_static.py).
 """
 
 import functools
