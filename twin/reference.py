@@ -109,9 +109,8 @@ class FineModel:
             adr = int(m.flex_vertadr[flex])
             edge_beam = np.where(rod.beam[:-1] == rod.beam[1:], rod.beam[:-1], rod.beam[1:])
             self._rods.append((np.where(free, ids, -1), adr, len(rod.points), edge_beam))
-        #: the rods as built (rest points, and per point its beam and arc fraction within it)
+        #: the rods as built (rest points, for dead loads too, and per point its beam and arc fraction)
         self.rods: tuple[RodPiece, ...] = tuple(rods)
-        self._rest = [rod.points.copy() for rod in rods]  # rest shape, for dead loads
         #: per body, the weight of its true mass (mN; the model's mass is scaled up to stiffen the
         #: edge constraints, so gravity is applied from here, not by MuJoCo)
         self.weight_mn = np.zeros((m.nbody, 3))
@@ -143,7 +142,7 @@ class FineModel:
         on the rods' current edges (``settings.follower``) or on their rest shape."""
         self.data.xfrc_applied[:, :3] = self.weight_mn
         self.data.xfrc_applied[:, 3:] = 0.0
-        shapes = self.vertex_positions() if self.settings.follower else self._rest
+        shapes = self.vertex_positions() if self.settings.follower else [r.points for r in self.rods]
         for (bodies, _, _, edge_beam), pts in zip(self._rods, shapes, strict=True):
             mid = 0.5 * (pts[1:] + pts[:-1])
             f = vertex_forces_mn(edge_forces_mn(pts, beam_current_ma[edge_beam], field_at(self.field_spec, mid)))

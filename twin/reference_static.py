@@ -321,14 +321,6 @@ class FineStatics:
         _, d, _ = solver.factors()
         return int(np.sum(np.asarray(d) < 0)) - self.ne
 
-    def multipliers(self, q: F64, current_ma: F64, weight: float = 1.0) -> F64:
-        """The constraint multipliers that best balance the forces at ``q`` (least squares:
-        ``J J' mu = -J f``), a start for Newton from a state not solved on this model."""
-        f, _ = self.residual(q, np.zeros(self.ne), current_ma, weight)
-        _, jac = self._constraints()
-        jjt = (jac @ jac.T).tocsc()
-        return np.asarray(spla.spsolve(jjt, -(jac @ f)))
-
     def solve(self, current_ma: F64, start: StaticResult | None = None, first_step: float = 0.25) -> StaticResult:
         """The equilibrium under ``current_ma`` (mA, ``sample.beams`` order) and the weight, reached
         from ``start`` (an earlier answer of this object; None: the unloaded rest shape, with every
@@ -609,6 +601,8 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
     from twin.reference import MESH_VOLTS_2X2, FineSettings
     from twin.samples import get_sample
 
+    if what not in ("cases", "paths"):
+        raise ValueError(f"mesh_cases: what is 'cases' or 'paths', got {what!r}")
     sample = get_sample(sample_name)
     models = [FineStatics(FineModel(sample, FieldSpec(), FineSettings(ds_mm=ds, mass_scale=1.0))) for ds in ds_mm]
     zero = np.zeros(len(sample.beams))
@@ -643,7 +637,7 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
                 listed.append(case)
         for e, done_cases in zip(entries, per_ds, strict=True):
             e["cases"] = done_cases
-    elif what == "paths":
+    else:
         checks: list[list[dict[str, object]]] = [[] for _ in ds_mm]
         vias: dict[int, tuple[list[float], list[StaticResult]]] = {}
         directs: dict[tuple[float, ...], list[StaticResult]] = {}
@@ -661,8 +655,6 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
                 check.append({**head, "via": at_via, "via_step": at_step, "direct": at_direct})
         for e, done in zip(entries, checks, strict=True):
             e["paths"] = done
-    else:
-        raise ValueError(f"mesh_cases: what is 'cases' or 'paths', got {what!r}")
     return entries
 
 
