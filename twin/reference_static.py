@@ -29,7 +29,12 @@ Newton (with the constraint Hessian ``d(J' mu)/dq``, the edges' tension stiffnes
 follows the load path: from the current state the loads change in steps of the load factor that
 double after a quick convergence and halve after a failed one. Each answer's stability is the
 inertia of the regularised KKT matrix (negative pivots of its LDL' less the constraint count: the
-reduced Hessian's negative eigenvalues, by Sylvester's law and the Schur complement).
+reduced Hessian's negative eigenvalues, by Sylvester's law and the Schur complement). A load path
+stays on stable states, as the device does: where a step's answer is unstable (Newton steps follow
+an equilibrium through a bifurcation onto the unstable branch just as well), it is left at that
+load by a descent (:meth:`FineStatics.descend`: a kick along the most unstable mode, then implicit
+steps of a damped flow, shifted just enough to stay positive definite), and the path goes on from
+the stable state reached.
 
 Finer rods are reached by **nested refinement** (:func:`refine`): the load path is followed on
 coarse rods, and each answer is carried onto the next finer rods (:func:`transfer`: every edge's
@@ -88,6 +93,14 @@ MIN_STEP = 1e-4
 #: mN mm/rad, per twist) and its iterations before a homotopy takes over
 RELAX_STIFFNESS = 1.0
 RELAX_ITERATIONS = 20
+#: :meth:`FineStatics.descend`'s kick off a saddle along its unstable mode (mm, the largest slide),
+#: its largest slide per step (mm) and its limit of steps
+DESCENT_KICK_MM = 1e-3
+#: the first shift of its search for a shift that makes the tangent positive definite (mN/mm in the
+#: slides' metric; raised x4 until it does)
+DESCENT_SHIFT = 1e-6
+DESCENT_STEP_MM = 0.2
+DESCENT_ITERATIONS = 80
 
 
 @dataclass(frozen=True)
@@ -107,6 +120,12 @@ class StaticResult:
     load_steps: int
     newton: int
     wall_s: float
+    #: the node heights of the saddle (or of the unsettled point next to one) that this answer was
+    #: reached from by :meth:`FineStatics.stabilise` (None: it was not)
+    saddle_z_mm: F64 | None = None
+    #: the descents from unstable states along the load path (:meth:`FineStatics.solve`) and off
+    #: the answer (:meth:`FineStatics.stabilise`)
+    descents: int = 0
 
 
 class FineStatics:
@@ -128,6 +147,7 @@ class FineStatics:
         self.ne = int(d.ne)
         #: tangents computed so far (each 40 force evaluations)
         self.tangents = 0
+        self._last_tangent: tuple[sp.csc_matrix, sp.csr_matrix] | None = None  # the last one factorised
         self._vertex_maps()
         self._colours()
 
@@ -269,6 +289,7 @@ class FineStatics:
     def _factor(self, q: F64, mu: F64, load: _Load) -> spla.SuperLU | None:
         self.tangents += 1
         a, jac = self.tangent(q, mu, load.current_ma, load.weight)  # (an offset is constant: no part of it)
+        self._last_tangent = (a, jac)
         try:
             return spla.splu(sp.bmat([[a, jac.T], [jac, None]], format="csc"))
         except RuntimeError:  # singular
@@ -314,24 +335,63 @@ class FineStatics:
     def negative_eigenvalues(self, q: F64, mu: F64, current_ma: F64) -> int:
         """Negative eigenvalues of the reduced Hessian at ``(q, mu)`` (0: stable)."""
         a, jac = self.tangent(q, mu, current_ma)
-        a = 0.5 * (a + a.T)
+        return self._negatives(a, jac, 0.0)
+
+    def _negatives(self, a: sp.csc_matrix, jac: sp.csr_matrix, shift: float) -> int:
+        """Negative eigenvalues of the reduced ``sym(a) + shift D`` (``D``: :meth:`_relax_scale`):
+        the negative pivots of the regularised KKT matrix's LDL' less the constraint count."""
+        a = 0.5 * (a + a.T) + shift * self._relax_scale()
         delta = 1e-10 * float(abs(a).max())
-        kkt = sp.bmat([[a, jac.T], [jac, -delta * sp.eye(self.ne)]], format="csc")
-        solver = qdldl.Solver(sp.triu(kkt, format="csc"))
-        _, d, _ = solver.factors()
-        return int(np.sum(np.asarray(d) < 0)) - self.ne
+        # (every column needs its diagonal entry in QDLDL's elimination tree: a coordinate with no
+        # stiffness at all, e.g. a twist at rest, gets 1e-4 of the constraints' regularisation)
+        for tiny in (1e-4 * delta, delta):  # (the second where a pivot vanished: a zero eigenvalue)
+            kkt = sp.bmat([[a + tiny * sp.eye(a.shape[0]), jac.T], [jac, -delta * sp.eye(self.ne)]], format="csc")
+            upper = sp.triu(kkt, format="csc")
+            upper.sort_indices()
+            try:
+                _, d, _ = qdldl.Solver(upper).factors()
+            except RuntimeError:
+                continue
+            return int(np.sum(np.asarray(d) < 0)) - self.ne
+        raise RuntimeError("FineStatics: the KKT matrix has no LDL' factorisation (a singular tangent)")
+
+    def unstable_modes(self, q: F64, mu: F64, current_ma: F64, weight: float = 1.0) -> tuple[F64, F64]:
+        """The negative eigenvalues of the reduced Hessian at ``(q, mu)``, most negative first,
+        and their eigenvectors (columns, coordinates only): ``S v = lambda D v`` with ``J v = 0``,
+        ``S`` the tangent's symmetric part (as in :meth:`negative_eigenvalues`; the Lorentz loads
+        follow the rods, and the skew part is ~1e-8 of the tangent), ``D`` 1 per slide and 0.01
+        per twist (:meth:`_relax_scale`). By shift-invert Lanczos on the KKT matrix with the
+        metric ``diag(D, 0)``, shifted below every eigenvalue (the shift is raised x4 from
+        ``DESCENT_SHIFT`` until ``S + shift D`` is positive definite on the constraints), so the
+        eigenvalues nearest the shift are the negative ones however far from zero they lie."""
+        a, jac = self.tangent(q, mu, current_ma, weight)
+        count = self._negatives(a, jac, 0.0)
+        if count <= 0:
+            return np.zeros(0), np.zeros((len(q), 0))
+        shift = DESCENT_SHIFT
+        while self._negatives(a, jac, shift) > 0:
+            shift *= 4.0
+        kkt = sp.bmat([[0.5 * (a + a.T), jac.T], [jac, None]], format="csc")
+        metric = sp.block_diag([self._relax_scale(), sp.csc_matrix((self.ne, self.ne))], format="csc")
+        start = np.random.default_rng(0).normal(size=kkt.shape[0])  # (ARPACK's own start is random)
+        vals, vecs = spla.eigsh(kkt, k=count, M=metric, sigma=-shift, which="LM", v0=start)
+        order = np.argsort(vals)
+        keep = order[vals[order] < 0]
+        return vals[keep], vecs[: len(q), keep]
 
     def solve(self, current_ma: F64, start: StaticResult | None = None, first_step: float = 0.25) -> StaticResult:
         """The equilibrium under ``current_ma`` (mA, ``sample.beams`` order) and the weight, reached
         from ``start`` (an earlier answer of this object; None: the unloaded rest shape, with every
-        load, weight included, growing together) along a load path of adaptive steps."""
+        load, weight included, growing together) along a load path of adaptive steps that stays on
+        stable states (``_follow``'s ``stay_stable``)."""
         t0 = time.perf_counter()
         cur = np.asarray(current_ma, dtype=float)
         if start is None:
             q, mu, cur0, w0 = self.q_rest.copy(), np.zeros(self.ne), np.zeros_like(cur), 0.0
         else:
             q, mu, cur0, w0 = start.q.copy(), start.mu.copy(), start.current_ma, 1.0
-        return self._follow(q, mu, lambda t: _Load(cur0 + t * (cur - cur0), w0 + t * (1.0 - w0)), cur, first_step, t0)
+        return self._follow(q, mu, lambda t: _Load(cur0 + t * (cur - cur0), w0 + t * (1.0 - w0)), cur, first_step, t0,
+                            stay_stable=True)
 
     def relax(self, q: F64, mu: F64, current_ma: F64,
               iterations: int = RELAX_ITERATIONS) -> tuple[F64, F64, bool, int]:
@@ -372,6 +432,64 @@ class FineStatics:
                 return q, mu, True, evals
         return q, mu, False, evals
 
+    def descend(self, q: F64, mu: F64, current_ma: F64, kick_mm: float = DESCENT_KICK_MM,
+                iterations: int = DESCENT_ITERATIONS, weight: float = 1.0) -> tuple[F64, F64, bool, int]:
+        """From an unstable state ``(q, mu)`` (a saddle, or a point near one that Newton's method
+        did not settle) to a stable equilibrium: a kick of ``kick_mm`` (the largest slide) along
+        its most unstable mode (:meth:`unstable_modes`, signed so that its largest slide is
+        positive; no kick where none is found), then implicit steps of the damped flow
+        ``D dq/dt = R(q)`` (Newton on ``A + lambda D``, ``D``: :meth:`_relax_scale`), with twice the
+        smallest ``lambda`` of ``lambda / 4, lambda, 4 lambda, ...`` that leaves ``A + lambda D``
+        positive definite on the constraints (the inertia of its KKT matrix). So an unstable mode
+        grows by about 2x a step and no step is drawn back to the saddle, and where ``A`` is
+        positive definite ``lambda`` halves each step and the steps become Newton's. No step moves
+        a slide by more than ``DESCENT_STEP_MM``. Returns the state, whether it converged
+        (``STEP_TOL``, ``CONSTRAINT_TOL``; at a point where ``A + lambda D`` is positive definite
+        for a ``lambda`` that has gone to nearly zero: a stable equilibrium, which
+        :meth:`stabilise` checks) and the steps it took (each one tangent). Under ``current_ma``
+        (mA) and ``weight`` times the rods' weight."""
+        nv = len(q)
+        slides = self.dof_kind < 3
+        lam = DESCENT_SHIFT
+        vals, vecs = self.unstable_modes(q, mu, current_ma, weight)
+        if len(vals):
+            v = vecs[:, 0] / vecs[slides, 0][np.argmax(np.abs(vecs[slides, 0]))]
+            q, lam = q + kick_mm * v, -2.0 * float(vals[0])
+        scale = self._relax_scale()
+        for it in range(1, iterations + 1):
+            r, c = self.residual(q, mu, current_ma, weight)
+            a, jac = self.tangent(q, mu, current_ma, weight)
+            self.tangents += 1
+            lam /= 4.0
+            while self._negatives(a, jac, lam) > 0:
+                lam *= 4.0
+            lam *= 2.0
+            sol = spla.splu(sp.bmat([[a + lam * scale, jac.T], [jac, None]], format="csc")).solve(np.r_[r, -c])
+            size = float(np.abs(sol[:nv]).max())
+            f = min(1.0, DESCENT_STEP_MM / size)
+            q, mu = q + f * sol[:nv], mu - f * sol[nv:]
+            if size < STEP_TOL and float(np.abs(c).max()) < CONSTRAINT_TOL:
+                return q, mu, True, it
+        return q, mu, False, iterations
+
+    def stabilise(self, found: StaticResult, rounds: int = 3) -> StaticResult:
+        """``found`` where its tangent has no negative eigenvalue; else (a saddle, or a point
+        next to one that Newton's method did not settle) the stable equilibrium that
+        :meth:`descend` reaches from it (tried again from where a descent ends unstable, up to
+        ``rounds`` times), with ``saddle_z_mm`` holding ``found``'s node heights and the costs
+        added up. (An answer that did not converge where the tangent is positive definite stays
+        as it is: a failed path, not a saddle.)"""
+        out = found
+        for _ in range(rounds):
+            if out.negative_eigenvalues == 0:
+                break
+            t0 = time.perf_counter()
+            q, mu, done, evals = self.descend(out.q, out.mu, out.current_ma)
+            nxt = self._result(q, mu, out.current_ma, done, out.load_steps, out.newton + evals, t0)
+            out = dataclasses.replace(nxt, wall_s=out.wall_s + nxt.wall_s, saddle_z_mm=found.node_z_mm,
+                                      descents=out.descents + 1)
+        return out
+
     def _relax_scale(self) -> sp.dia_matrix:
         return sp.diags(np.where(self.dof_kind < 3, 1.0, 0.01))
 
@@ -391,10 +509,15 @@ class FineStatics:
         return dataclasses.replace(out, newton=out.newton + evals)
 
     def _follow(self, q: F64, mu: F64, load_at: Callable[[float], _Load], cur: F64, first_step: float,
-                t0: float) -> StaticResult:
+                t0: float, stay_stable: bool = False) -> StaticResult:
         """Follow the equilibria of ``load_at(t)`` from ``(q, mu)`` (one of ``load_at(0)``'s) to
-        ``t = 1`` in adaptive steps."""
-        lam, step, steps, newton, ok = 0.0, first_step, 0, 0, True
+        ``t = 1`` in adaptive steps. With ``stay_stable`` (a load path, whose states the device
+        passes through), each step's answer is checked for stability by the inertia of the last
+        tangent factorised (no extra evaluations), and where the path has passed a bifurcation or a
+        limit point onto an unstable branch, by a fresh tangent, it is left there, at that load, by
+        :meth:`descend` (the device leaves an unstable state where it becomes one) and followed on
+        from the stable state reached."""
+        lam, step, steps, newton, ok, descents = 0.0, first_step, 0, 0, True, 0
         lu: spla.SuperLU | None = None
         last: tuple[float, F64, F64] | None = None  # the previous path point, for a secant predictor
         while lam < 1.0 and step >= MIN_STEP:
@@ -409,6 +532,15 @@ class FineStatics:
             if not ok:  # full Newton from the last point (the predictor can overshoot a bend of the path)
                 q1, mu1, ok, its, tangents, lu1 = self._newton(q, mu, load, None, chord=False)
                 newton += its
+            if ok and stay_stable and self._last_tangent is not None and self._negatives(*self._last_tangent, 0.0) > 0:
+                a, jac = self.tangent(q1, mu1, load.current_ma, load.weight)
+                if self._negatives(a, jac, 0.0) > 0:
+                    q1, mu1, ok, its = self.descend(q1, mu1, load.current_ma, weight=load.weight)
+                    newton, descents = newton + its, descents + 1
+                    if ok:
+                        q, mu, lam, steps, lu, last = q1, mu1, t, steps + 1, None, None
+                        continue
+                    return self._result(q1, mu1, cur, False, steps, newton, t0, descents)
             if ok:
                 last = (lam, q, mu)
                 q, mu, lam, steps, lu = q1, mu1, t, steps + 1, lu1
@@ -417,13 +549,14 @@ class FineStatics:
             else:
                 step /= 2
                 lu = None
-        return self._result(q, mu, cur, lam >= 1.0, steps, newton, t0)
+        return self._result(q, mu, cur, lam >= 1.0, steps, newton, t0, descents)
 
-    def _result(self, q: F64, mu: F64, cur: F64, done: bool, steps: int, newton: int, t0: float) -> StaticResult:
+    def _result(self, q: F64, mu: F64, cur: F64, done: bool, steps: int, newton: int, t0: float,
+                descents: int = 0) -> StaticResult:
         r, _ = self.residual(q, mu, cur)
         neg = self.negative_eigenvalues(q, mu, cur)
         return StaticResult(self.node_z_mm(q), q, mu, cur.copy(), done, float(np.abs(r).max()), neg, steps, newton,
-                            time.perf_counter() - t0)
+                            time.perf_counter() - t0, descents=descents)
 
 
 @dataclass(frozen=True)
@@ -549,10 +682,11 @@ MESH_PATHS: tuple[tuple[tuple[float, ...], int], ...] = (
 
 def refine(models: list[FineStatics], first: StaticResult, current_ma: F64) -> list[StaticResult]:
     """``first`` (an answer of ``models[0]``) and its refinements onto each of ``models[1:]`` in
-    turn (:func:`transfer`, then :meth:`FineStatics.solve_near` from there)."""
+    turn (:func:`transfer`, then :meth:`FineStatics.solve_near` from there, and where that ends
+    in a saddle, :meth:`FineStatics.stabilise`)."""
     out = [first]
     for src, dst in itertools.pairwise(models):
-        out.append(dst.solve_near(transfer(src, out[-1].q, dst), current_ma))
+        out.append(dst.stabilise(dst.solve_near(transfer(src, out[-1].q, dst), current_ma)))
     return out
 
 
@@ -616,15 +750,19 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
         for ds, m, b in zip(ds_mm, models, bases, strict=True)]
 
     def solved(label: str, cur: F64, start: StaticResult) -> list[StaticResult]:
-        rs = refine(models, models[0].solve(cur, start=start), cur)
+        rs = refine(models, models[0].stabilise(models[0].solve(cur, start=start)), cur)
         for ds, r, b in zip(ds_mm, rs, bases, strict=True):
+            saddle = "" if r.saddle_z_mm is None else f", from the saddle {np.round(r.saddle_z_mm - b.node_z_mm, 5)}"
             print(f"{sample_name} ds {ds} mm, {label}: {np.round(r.node_z_mm - b.node_z_mm, 5)} "
-                  f"({r.negative_eigenvalues} negative eigenvalues, {r.load_steps} load steps, "
+                  f"({r.negative_eigenvalues} negative eigenvalues{saddle}, {r.descents} descents, "
+                  f"{r.load_steps} load steps, "
                   f"{r.newton} Newton iterations, {r.wall_s:.0f} s)", flush=True)
         return rs
 
     def record(head: dict[str, object], rs: list[StaticResult]) -> list[dict[str, object]]:
-        return [_case(head, r, (r.node_z_mm - b.node_z_mm).tolist()) for r, b in zip(rs, bases, strict=True)]
+        return [_case(head, r, (r.node_z_mm - b.node_z_mm).tolist(),
+                      None if r.saddle_z_mm is None else (r.saddle_z_mm - b.node_z_mm).tolist())
+                for r, b in zip(rs, bases, strict=True)]
 
     if what == "cases":
         from twin.actuation.network import build_network
@@ -658,12 +796,14 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
     return entries
 
 
-def _case(head: dict[str, object], r: StaticResult, dz: object) -> dict[str, object]:
+def _case(head: dict[str, object], r: StaticResult, dz: object, saddle_dz: object = None) -> dict[str, object]:
     out = dict(head)
     if dz is not None:
         out["node_dz_mm"] = dz
+    if saddle_dz is not None:
+        out["saddle_dz_mm"] = saddle_dz
     out.update(converged=r.converged, residual_mn=r.residual_mn, negative_eigenvalues=r.negative_eigenvalues,
-               load_steps=r.load_steps, newton=r.newton, wall_s=round(r.wall_s, 1))
+               descents=r.descents, load_steps=r.load_steps, newton=r.newton, wall_s=round(r.wall_s, 1))
     return out
 
 
