@@ -50,6 +50,33 @@ def test_the_coloured_tangent_equals_dense_finite_differences():
     assert np.abs(dense).max() > 0 and a.nnz < 0.05 * dense.size  # local: a few % of the entries
 
 
+def test_the_unstable_modes_equal_the_dense_reduced_eigenproblem():
+    """The saddle descent's modes (shift-invert Lanczos on the KKT matrix, shifted below the
+    spectrum) against the dense eigenproblem on the constraints' null space (an orthonormal basis Z
+    by SVD: ``Z'SZ x = lambda Z'DZ x``, S the tangent's symmetric part), on a coarse 2x2 at a
+    deformed state (its sag under its weight, scaled by 1.05: edges stretched, four negative
+    eigenvalues): the same negative eigenvalues, as many as the inertia counts, most negative
+    first, and eigenvectors tangent to the constraints that satisfy the projected equation."""
+    import scipy.linalg as sla
+
+    st = FineStatics(FineModel(get_sample("2x2-nonlinear"), FieldSpec(), FineSettings(ds_mm=0.5, mass_scale=1.0)))
+    cur = np.zeros(len(st.fine.sample.beams))
+    sag = st.solve(cur)
+    assert sag.negative_eigenvalues == 0
+    q, mu = st.q_rest + 1.05 * (sag.q - st.q_rest), 1.05 * sag.mu
+    vals, vecs = st.unstable_modes(q, mu, cur)
+    a, jac = st.tangent(q, mu, cur)
+    sym = 0.5 * (a + a.T).toarray()
+    z = sla.null_space(jac.toarray())
+    d = np.where(st.dof_kind < 3, 1.0, 0.01)
+    dense = sla.eigh(z.T @ sym @ z, z.T @ (d[:, None] * z), eigvals_only=True)
+    assert 2 <= len(vals) == np.count_nonzero(dense < 0) == st.negative_eigenvalues(q, mu, cur)
+    assert np.allclose(vals, dense[: len(vals)], rtol=1e-8)
+    assert np.all(np.diff(vals) > 0)
+    assert np.abs(jac @ vecs).max() < 1e-10 * np.abs(vecs).max()
+    assert np.abs(z.T @ (sym @ vecs - d[:, None] * vecs * vals)).max() < 1e-8 * np.abs(sym @ vecs).max()
+
+
 def test_static_equilibrium_is_stable_exact_and_path_independent_on_a_beam():
     """One beam at a coarse resolution: from the rest shape and via 0.5 mA the same stable state,
     forces balanced and edges at their length."""
@@ -128,18 +155,19 @@ def test_the_static_reference_reproduces_its_data():
 
 
 def test_the_static_2x2_agrees_with_the_time_stepped_one_and_the_corotational_model():
-    """The 2x2 mesh at ds 0.1 mm (gravity on, from the 0 V state), where the static path ends in a
-    stable state: the static solve and the stored time-stepped settle
-    (tests/data/fine_reference_2x2.json) within 1.5% of the case's largest displacement, and the
-    corotational model within the issue's 5% of the static answer (3.7%; README, The 2x2 mesh)."""
+    """The 2x2 mesh at ds 0.1 mm (gravity on, from the 0 V state, the static paths on stable
+    states): the static solve and the stored time-stepped settle
+    (tests/data/fine_reference_2x2.json) within 1.5% of the case's largest displacement
+    (0.96-1.22%), and the corotational model within the issue's 5% of the static answer
+    (3.7-4.3%; README, The 2x2 mesh)."""
     from twin.fidelity import fast_mesh
     from twin.statics.corot_solver import PIECE_MM
 
     static = _static_mesh("cases")[0.1]
     stepped = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     assert static["ds_mm"] == stepped["settings"]["ds_mm"] == 0.1
-    cases = [c for c in static["cases"] if c["negative_eigenvalues"] == 0]
-    assert cases and all(c["converged"] for c in cases)
+    cases = static["cases"]
+    assert len(cases) == 3 and all(c["converged"] and c["negative_eigenvalues"] == 0 for c in cases)
     by_volts = {tuple(c["volts"]): np.array(c["node_dz_mm"]) for c in stepped["cases"]}
     corot = fast_mesh(static["sample"], [c["volts"] for c in cases], piece_mm=PIECE_MM)
     for case, c in zip(cases, corot, strict=True):
@@ -147,6 +175,35 @@ def test_the_static_2x2_agrees_with_the_time_stepped_one_and_the_corotational_mo
         scale = np.abs(z).max()
         assert np.abs(by_volts[tuple(case["volts"])] - z).max() < 0.015 * scale, case["volts"]
         assert np.abs(c - z).max() < 0.05 * scale, case["volts"]
+
+
+@pytest.mark.slow
+def test_a_saddle_of_the_2x2_descends_to_the_stable_state_of_the_load_path():
+    """The taut 2 V drive's stable state on the ds 0.2 mm rods' path (no descent needed there),
+    refined onto ds 0.1 mm, lands next to a saddle of those rods (negative eigenvalues); from it
+    ``stabilise`` descends to a stable equilibrium (forces balanced to 1e-9 mN, edges at their
+    length), within 1% of the one the ds 0.1 mm rods' own path reaches by leaving its unstable
+    branch (stored; 0.3%). ~4 min."""
+    from twin.actuation.network import build_network
+    from twin.reference_static import transfer
+
+    s = get_sample("2x2-nonlinear")
+    coarse, fine = (FineStatics(FineModel(s, FieldSpec(), FineSettings(ds_mm=ds, mass_scale=1.0))) for ds in (0.2, 0.1))
+    volts = (2.0, 2.0, 0, 0, 0, 0, 2.0, 2.0)
+    cur = build_network(s).current_matrix @ np.asarray(volts)
+    path = coarse.solve(cur, start=coarse.solve(np.zeros(len(s.beams))))
+    assert path.converged and path.negative_eigenvalues == 0 and path.descents == 0
+    near = fine.solve_near(transfer(coarse, path.q, fine), cur)
+    assert near.negative_eigenvalues > 0
+    out = fine.stabilise(near)
+    assert out.negative_eigenvalues == 0 and out.converged and out.descents >= 1
+    r, c = fine.residual(out.q, out.mu, cur)
+    assert np.abs(r).max() < 1e-9 and np.abs(c).max() < 1e-10
+    stored = _static_mesh("cases")[0.1]
+    case = next(c for c in stored["cases"] if tuple(c["volts"]) == volts)
+    z = np.array(case["node_dz_mm"])
+    assert case["descents"] >= 1 and case["negative_eigenvalues"] == 0
+    assert np.abs(out.node_z_mm - np.array(stored["base_z_mm"]) - z).max() < 0.01 * np.abs(z).max()
 
 
 def _beam_statics(ds_mm: float) -> FineStatics:
@@ -235,35 +292,36 @@ def _static_mesh(part: str) -> dict[float, dict]:
 
 def test_the_fine_2x2_refines_by_less_than_2_percent_at_the_default_resolution():
     """The 2x2's three cases (paths from the 0 V state at ds 0.1 mm, refined to 0.0125 mm): every
-    answer converged, each halving of ds changes the node heights by less than 0.6x the change
-    before, and ds 0.025 -> 0.0125 mm by less than 2% of the largest displacement (README:
-    0.3-0.4%). The paths to the two symmetric drives end in saddles (2 negative eigenvalues) at
-    every resolution, the third case in a stable state."""
+    answer converged and stable, each halving of ds changes the node heights by less than 0.6x the
+    change before, and ds 0.025 -> 0.0125 mm by less than 2% of the largest displacement (README:
+    0.27-0.30%). The paths to the two symmetric drives each left an unstable branch once (without
+    that they ended in saddles), the third did not need to; no refinement needed a descent."""
     mesh = _static_mesh("cases")
     ds = sorted(mesh, reverse=True)
     assert DEFAULT_DS_MM in ds and DEFAULT_DS_MM / 2 in ds
     for k in range(len(mesh[ds[0]]["cases"])):
         cases = [mesh[d]["cases"][k] for d in ds]
-        assert all(c["converged"] for c in cases), cases[0]["volts"]
-        assert len({c["negative_eigenvalues"] for c in cases}) == 1  # one branch at every resolution
+        assert all(c["converged"] and c["negative_eigenvalues"] == 0 for c in cases), cases[0]["volts"]
+        assert all(c["descents"] == 0 for c in cases[1:]), cases[0]["volts"]  # refined on the same branch
         z = np.array([c["node_dz_mm"] for c in cases])
         changes = np.abs(np.diff(z, axis=0)).max(axis=1)
         assert np.all(changes[1:] < 0.6 * changes[:-1]), z
         i = ds.index(DEFAULT_DS_MM)
         assert np.abs(z[i] - z[i + 1]).max() < 0.02 * np.abs(z[-1]).max(), z
-    assert [c["negative_eigenvalues"] for c in mesh[ds[0]]["cases"]] == [2, 2, 0]
+    assert [c["descents"] for c in mesh[ds[0]]["cases"]] == [1, 1, 0]
 
 
 def test_the_corotational_2x2_is_within_1_percent_of_the_converged_fine_rods():
     """The twin issue's 5% on the 2x2, against the mesh-converged fine rods (ds 0.0125 mm) in
-    their stable state: the corotational model (0.7 mm pieces) within 0.21% of the largest
-    displacement (README); against the same rods at ds 0.1 mm it is 3.7% (their mesh error)."""
+    the stable states of their load paths: the corotational model (0.7 mm pieces) within
+    0.21-0.61% of the largest displacement on all three cases (README); against the same rods at
+    ds 0.1 mm it is 3.7-4.3% (their mesh error)."""
     from twin.fidelity import fast_mesh
     from twin.statics.corot_solver import PIECE_MM
 
     mesh = _static_mesh("cases")
-    finest = [c for c in mesh[min(mesh)]["cases"] if c["negative_eigenvalues"] == 0]
-    assert finest
+    finest = mesh[min(mesh)]["cases"]
+    assert len(finest) == 3 and all(c["negative_eigenvalues"] == 0 for c in finest)
     corot = fast_mesh("2x2-nonlinear", [c["volts"] for c in finest], piece_mm=PIECE_MM)
     for case, c in zip(finest, corot, strict=True):
         z = np.array(case["node_dz_mm"])
