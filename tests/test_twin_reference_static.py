@@ -332,9 +332,9 @@ def test_the_corotational_2x2_follows_the_converged_fine_rods_along_the_load_pat
     """The load-path checks, statically (``--what paths``: quasi-static paths of the fine rods at
     ds 0.1 mm, refined to the default 0.025 mm): under each random via drive, and at each target
     reached from it and from the 0 V state, the corotational model's warm settles along the same
-    paths end within 1% of the fine rods' largest displacement wherever the fine end is stable
-    (0.13-0.87%), the slack drive's two ends 24% apart included (its path dependence is the
-    physics'); the fine rods' paths from the 0 V state to the taut drive end in a saddle."""
+    paths end within 1% of the fine rods' largest displacement (0.13-0.87%), the slack drive's two
+    ends 24% apart included (its path dependence is the physics'). Every fine end is a stable
+    state (the path from the 0 V state to the taut drive leaves an unstable branch once)."""
     from twin.fidelity import PathSpec, corot_paths
 
     checks = _static_mesh("paths")[DEFAULT_DS_MM]["paths"]
@@ -345,10 +345,8 @@ def test_the_corotational_2x2_follows_the_converged_fine_rods_along_the_load_pat
         corot = corot_paths(spec)
         for key in ("via", "via_step", "direct"):
             end = check[key]
-            assert end["converged"], (check["target_volts"], key)
-            if end["negative_eigenvalues"]:
-                continue
+            assert end["converged"] and end["negative_eigenvalues"] == 0, (check["target_volts"], key)
             z = np.array(end["node_dz_mm"])
             assert np.abs(corot[key] - z).max() < 0.01 * np.abs(z).max(), (check["target_volts"], key)
             compared += 1
-    assert compared >= 7
+    assert compared == 9

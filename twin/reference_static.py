@@ -359,7 +359,7 @@ class FineStatics:
         """The negative eigenvalues of the reduced Hessian at ``(q, mu)``, most negative first,
         and their eigenvectors (columns, coordinates only): ``S v = lambda D v`` with ``J v = 0``,
         ``S`` the tangent's symmetric part (as in :meth:`negative_eigenvalues`; the Lorentz loads
-        follow the rods, and the skew part is ~1e-8 of the tangent), ``D`` 1 per slide and 0.01
+        follow the rods; its skew part is ~3e-8 of it on the 2x2), ``D`` 1 per slide and 0.01
         per twist (:meth:`_relax_scale`). By shift-invert Lanczos on the KKT matrix with the
         metric ``diag(D, 0)``, shifted below every eigenvalue (the shift is raised x4 from
         ``DESCENT_SHIFT`` until ``S + shift D`` is positive definite on the constraints), so the
@@ -666,10 +666,10 @@ DEFAULT_DS_MM = 0.025
 #: default: its load path is followed at the first, and every answer refined onto the others in
 #: turn (:func:`refine`; ~5 min in all; 0.00625 mm takes 6-23 min a current)
 BEAM_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
-#: the static 2x2 mesh reference's: its load paths are followed at the first (7-13 min a path), and
-#: every answer is refined onto the others in turn (:func:`refine`, 0.5-2 min each)
+#: the static 2x2 mesh reference's: its load paths are followed at the first (5.5-8 min a path), and
+#: every answer is refined onto the others in turn (:func:`refine`, 0.5-1 min each)
 MESH_DS_MM: tuple[float, ...] = (0.1, 0.05, 0.025, 0.0125)
-#: the load-path checks' (down to the default resolution; paths at 0.1 mm, ~8 min each)
+#: the load-path checks' (down to the default resolution; paths at 0.1 mm, 0.5-9 min each)
 PATHS_DS_MM: tuple[float, ...] = (0.1, 0.05, 0.025)
 #: the load-path checks of the time-stepped reference (``tests/data/fine_paths_2x2.json``):
 #: (target volts, the index of the random drive of ``default_rng(0)`` the via path starts from)
