@@ -16,7 +16,8 @@ within 5% of the fine 2x2 mesh on its three cases (3.6-4.9%; 4.7% and 5.7% at th
 checks' two random drives). The 5% criteria of the twin issue that do not hold are kept as strict xfails,
 so that the day a model meets them the suite says so. Those misses are against this data, the time-stepped
 rods at ds 0.1 mm (4% stiff on the 2x2, made before the rest-shape fix of session 12); against the
-mesh-converged static rods the corotational 2x2 is within 1% (tests/test_twin_reference_static.py).
+mesh-converged static rods, on stable load paths, the corotational 2x2 is within 1% on all three cases
+(0.21-0.61%) and at all nine ends of the load-path checks (0.13-0.87%) (tests/test_twin_reference_static.py).
 """
 
 import functools
@@ -139,8 +140,9 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_me
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="known gap: the corotational 2x2 settles 1.2% apart along different load "
-                                       "paths at 2 V (README); the damped fine rods end 1.7% apart there (below)")
+@pytest.mark.xfail(strict=True, reason="the corotational 2x2 settles 1.2% apart along different load paths at "
+                                       "2 V (README); so do the physics' rods: the quasi-static fine rods at ds "
+                                       "0.025 mm end 1.2% apart there, the damped time-stepped ones 1.7% (below)")
 def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
     from twin.fidelity import path_spread
 
