@@ -50,7 +50,12 @@ from twin.statics.superelement import GRAVITY_MM_MS2
 
 @dataclass(frozen=True)
 class FineSettings:
-    """Discretisation and settling settings of the fine reference (mm, ms)."""
+    """Discretisation and settling settings of the fine reference (mm, ms).
+
+    ``ds_mm`` defaults to the time-stepped reference's resolution, 0.1 mm, where a settle takes
+    minutes; it is 8.8-16% stiff at large loads. The fine rods' equilibria are converged at
+    ``twin.reference_static.DEFAULT_DS_MM`` (0.025 mm: halving it changes them by <= 1.2%), which the
+    static solve reaches by nested refinement (``twin.reference_static.refine``)."""
 
     ds_mm: float = 0.1
     timestep_ms: float = 0.1
