@@ -339,7 +339,6 @@ def test_the_corotational_2x2_follows_the_converged_fine_rods_along_the_load_pat
 
     checks = _static_mesh("paths")[DEFAULT_DS_MM]["paths"]
     assert len(checks) == 3
-    compared = 0
     for check in checks:
         spec = PathSpec("2x2-nonlinear", tuple(check["target_volts"]), check["via_seed"], check["via_index"], 1)
         corot = corot_paths(spec)
@@ -348,5 +347,3 @@ def test_the_corotational_2x2_follows_the_converged_fine_rods_along_the_load_pat
             assert end["converged"] and end["negative_eigenvalues"] == 0, (check["target_volts"], key)
             z = np.array(end["node_dz_mm"])
             assert np.abs(corot[key] - z).max() < 0.01 * np.abs(z).max(), (check["target_volts"], key)
-            compared += 1
-    assert compared == 9

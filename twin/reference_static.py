@@ -364,10 +364,13 @@ class FineStatics:
         metric ``diag(D, 0)``, shifted below every eigenvalue (the shift is raised x4 from
         ``DESCENT_SHIFT`` until ``S + shift D`` is positive definite on the constraints), so the
         eigenvalues nearest the shift are the negative ones however far from zero they lie."""
-        a, jac = self.tangent(q, mu, current_ma, weight)
+        return self._unstable_modes(*self.tangent(q, mu, current_ma, weight))
+
+    def _unstable_modes(self, a: sp.csc_matrix, jac: sp.csr_matrix) -> tuple[F64, F64]:
+        """:meth:`unstable_modes` of the tangent ``a`` and constraint Jacobian ``jac``."""
         count = self._negatives(a, jac, 0.0)
         if count <= 0:
-            return np.zeros(0), np.zeros((len(q), 0))
+            return np.zeros(0), np.zeros((a.shape[0], 0))
         shift = DESCENT_SHIFT
         while self._negatives(a, jac, shift) > 0:
             shift *= 4.0
@@ -377,7 +380,7 @@ class FineStatics:
         vals, vecs = spla.eigsh(kkt, k=count, M=metric, sigma=-shift, which="LM", v0=start)
         order = np.argsort(vals)
         keep = order[vals[order] < 0]
-        return vals[keep], vecs[: len(q), keep]
+        return vals[keep], vecs[: a.shape[0], keep]
 
     def solve(self, current_ma: F64, start: StaticResult | None = None, first_step: float = 0.25) -> StaticResult:
         """The equilibrium under ``current_ma`` (mA, ``sample.beams`` order) and the weight, reached
@@ -433,7 +436,8 @@ class FineStatics:
         return q, mu, False, evals
 
     def descend(self, q: F64, mu: F64, current_ma: F64, kick_mm: float = DESCENT_KICK_MM,
-                iterations: int = DESCENT_ITERATIONS, weight: float = 1.0) -> tuple[F64, F64, bool, int]:
+                iterations: int = DESCENT_ITERATIONS, weight: float = 1.0,
+                tangent: tuple[sp.csc_matrix, sp.csr_matrix] | None = None) -> tuple[F64, F64, bool, int]:
         """From an unstable state ``(q, mu)`` (a saddle, or a point near one that Newton's method
         did not settle) to a stable equilibrium: a kick of ``kick_mm`` (the largest slide) along
         its most unstable mode (:meth:`unstable_modes`, signed so that its largest slide is
@@ -447,11 +451,12 @@ class FineStatics:
         (``STEP_TOL``, ``CONSTRAINT_TOL``; at a point where ``A + lambda D`` is positive definite
         for a ``lambda`` that has gone to nearly zero: a stable equilibrium, which
         :meth:`stabilise` checks) and the steps it took (each one tangent). Under ``current_ma``
-        (mA) and ``weight`` times the rods' weight."""
+        (mA) and ``weight`` times the rods' weight; ``tangent``: :meth:`tangent` at ``(q, mu)`` where
+        the caller has it already."""
         nv = len(q)
         slides = self.dof_kind < 3
         lam = DESCENT_SHIFT
-        vals, vecs = self.unstable_modes(q, mu, current_ma, weight)
+        vals, vecs = self._unstable_modes(*(tangent or self.tangent(q, mu, current_ma, weight)))
         if len(vals):
             v = vecs[:, 0] / vecs[slides, 0][np.argmax(np.abs(vecs[slides, 0]))]
             q, lam = q + kick_mm * v, -2.0 * float(vals[0])
@@ -535,7 +540,7 @@ class FineStatics:
             if ok and stay_stable and self._last_tangent is not None and self._negatives(*self._last_tangent, 0.0) > 0:
                 a, jac = self.tangent(q1, mu1, load.current_ma, load.weight)
                 if self._negatives(a, jac, 0.0) > 0:
-                    q1, mu1, ok, its = self.descend(q1, mu1, load.current_ma, weight=load.weight)
+                    q1, mu1, ok, its = self.descend(q1, mu1, load.current_ma, weight=load.weight, tangent=(a, jac))
                     newton, descents = newton + its, descents + 1
                     if ok:
                         q, mu, lam, steps, lu, last = q1, mu1, t, steps + 1, None, None
