@@ -6,7 +6,7 @@ with a dome target of 0.1 L, on the coupling C identified on the twin exactly as
 below (``model_inverse_<s>_network_s``; no twin needed). The solve time depends on the structure
 and conditioning of C and on which limits are active. With ``loops``: every scenario in
 ``scenarios/`` run on the twin with ground-truth measurement and no rendering
-(:class:`control.plants.TruthOnly`), reporting evaluations and wall time per controller (minutes).
+(:class:`metatwin.control.plants.TruthOnly`), reporting evaluations and wall time per controller (minutes).
 
 The network-only model (no twin) is the linear Lorentz-force response of a grounded graph of
 nodes: forces proportional to the beam currents of the real resistor network, shared by the end
@@ -23,14 +23,14 @@ from typing import Any
 
 import numpy as np
 
-from control.backend import Limits
-from control.coupling import LinearModel
-from control.feasible import feasible_set
-from control.figures import emit_figures
-from control.inverse import solve_inverse
-from control.targets import shape_target
-from twin.actuation.network import build_network
-from twin.samples import Sample, get_sample
+from metatwin.control.coupling import LinearModel
+from metatwin.control.feasible import feasible_set
+from metatwin.control.inverse import solve_inverse
+from metatwin.control.targets import shape_target
+from metatwin.core.backend import Limits
+from metatwin.core.figures import emit_figures
+from metatwin.core.network import build_network
+from metatwin.core.samples import Sample, get_sample
 
 
 def network_model(sample: Sample, gain_mm_per_ma: float = 0.1) -> LinearModel:
@@ -66,11 +66,11 @@ def time_inverse(sample: Sample, model: LinearModel, repeats: int = 50) -> dict[
 
 def twin_model(sample: Sample) -> LinearModel:
     """C identified on the unperturbed twin of ``sample`` as a run does (lsq, ground truth)."""
-    from control.coupling import identify
-    from control.evaluate import MeasuredPlant
-    from control.measurement import truth_measure
-    from control.plants import TruthOnly
-    from twin.backend import open_twin
+    from metatwin.control.coupling import identify
+    from metatwin.control.evaluate import MeasuredPlant
+    from metatwin.control.measurement import truth_measure
+    from metatwin.control.plants import TruthOnly
+    from metatwin.twin.backend import open_twin
 
     fs = feasible_set(Limits(), [build_network(sample).current_matrix])
     with TruthOnly(open_twin(sample)) as twin:
@@ -80,9 +80,9 @@ def twin_model(sample: Sample) -> LinearModel:
 
 def bench_loops(folder: Path, progress: Any) -> list[dict[str, Any]]:
     """Every scenario of ``folder`` on the twin, ground truth, no renders, one row per controller."""
-    from control.plants import TruthOnly, open_twin_for
-    from control.run import run_scenario
-    from control.scenario import load_scenario
+    from metatwin.control.plants import TruthOnly, open_twin_for
+    from metatwin.control.run import run_scenario
+    from metatwin.control.scenario import load_scenario
 
     out = []
     for path in sorted(folder.glob("*.toml")):

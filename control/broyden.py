@@ -23,11 +23,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from control.coupling import LinearModel
-from control.errors import ConfigError
-from control.evaluate import Evaluation, MeasuredPlant
-from control.experiment import LoopResult, flat_loss
-from control.inverse import solve_inverse
+from metatwin.control.coupling import LinearModel
+from metatwin.control.evaluate import Evaluation, MeasuredPlant
+from metatwin.control.experiment import LoopResult, flat_loss
+from metatwin.control.inverse import solve_inverse
+from metatwin.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

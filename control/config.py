@@ -15,7 +15,7 @@ import typing
 from collections.abc import Mapping
 from typing import Any, TypeVar
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 T = TypeVar("T")
 

@@ -31,9 +31,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from control.evaluate import MeasuredPlant
-from control.feasible import FeasibleSet
+from metatwin.control.evaluate import MeasuredPlant
+from metatwin.control.feasible import FeasibleSet
+from metatwin.core.errors import ConfigError
 
 METHODS = ("lsq", "sweep", "central")
 

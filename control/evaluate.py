@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Backend, Frame
-from control.errors import DeviceError, LimitError
-from control.feasible import FeasibleSet
-from control.measurement import Measure
+from metatwin.control.feasible import FeasibleSet
+from metatwin.control.measurement import Measure
+from metatwin.core.backend import Backend, Frame
+from metatwin.core.errors import DeviceError, LimitError
 
 
 @dataclass(frozen=True)

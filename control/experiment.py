@@ -30,8 +30,8 @@ import numpy as np
 import scipy.optimize as so
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from control.evaluate import Evaluation, MeasuredPlant
+from metatwin.control.evaluate import Evaluation, MeasuredPlant
+from metatwin.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

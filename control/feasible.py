@@ -20,8 +20,8 @@ import numpy as np
 import scipy.optimize as so
 from numpy.typing import NDArray
 
-from control.backend import Limits
-from control.errors import ConfigError
+from metatwin.core.backend import Limits
+from metatwin.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

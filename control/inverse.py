@@ -25,9 +25,9 @@ import numpy as np
 import scipy.optimize as so
 from numpy.typing import NDArray
 
-from control.coupling import LinearModel
-from control.errors import ConfigError
-from control.feasible import FeasibleSet
+from metatwin.control.coupling import LinearModel
+from metatwin.control.feasible import FeasibleSet
+from metatwin.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

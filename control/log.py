@@ -25,10 +25,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 from numpy.typing import NDArray
 
-from control.backend import Frame
-from control.evaluate import Evaluation
-from control.report import interpolate
-from twin.samples import Sample
+from metatwin.control.evaluate import Evaluation
+from metatwin.control.report import interpolate
+from metatwin.core.backend import Frame
+from metatwin.core.samples import Sample
 
 ERROR_SPAN = 0.05  # fraction of L at which the surface colour saturates
 
@@ -83,7 +83,7 @@ def grid_triangles(n: int) -> NDArray[np.uint32]:
 
 def surface_available() -> bool:
     try:
-        from control.vision.surface import interpolate_surface  # noqa: F401
+        from metatwin.control.vision.surface import interpolate_surface  # noqa: F401
     except ImportError:
         return False
     return True
@@ -114,7 +114,7 @@ class RunLog:
         self.rec.send_recording_name(recording_name)
         self._triangles = grid_triangles(21)
         if surface and not self.surface:
-            self.text("no surface mesh: control.vision.surface is not available", level="WARN")
+            self.text("no surface mesh: metatwin.control.vision.surface is not available", level="WARN")
 
     def text(self, message: str, controller: str = "", level: str = "INFO") -> None:
         self.rec.log(f"{controller}/events" if controller else "events", rr.TextLog(message, level=level))

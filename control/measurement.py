@@ -5,7 +5,7 @@ A measure callable returns a :class:`Reading`-like value with ``dz_mm`` (K,) and
 
 Two sources:
 
-- ``"vision"`` (default for twin, hil and rig): the stereo pipeline of ``control.vision``, against a
+- ``"vision"`` (default for twin, hil and rig): the stereo pipeline of ``metatwin.control.vision``, against a
   flat reference frame captured after a reset (as the paper measures heights).
 - ``"truth"``: the twin's ground truth ``frame.truth_dz_mm``, for quick rehearsals and tests; a rig
   frame has none and is refused.
@@ -21,8 +21,8 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Backend, Frame
-from control.errors import ConfigError, DeviceError
+from metatwin.core.backend import Backend, Frame
+from metatwin.core.errors import ConfigError, DeviceError
 
 SOURCES = ("vision", "truth")
 
@@ -61,17 +61,17 @@ def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, 
     the same cameras), captures ``reference_frames``
     frames of the flat state and averages them into the reference (its noise would otherwise bias
     every later measurement of a node the same way), and returns ``measure(frame)`` built on
-    ``control.vision``: node displacements (mm) along the sample normal; nodes that are not found,
+    ``metatwin.control.vision``: node displacements (mm) along the sample normal; nodes that are not found,
     found twice, hidden or inconsistent between the views come back invalid. The measure tracks:
     each node is searched within ``track_mm`` of its last valid position first (the flat one at
     the start and after a loss), then over the whole range where it is lost there."""
     try:
-        from control.vision.calibration import load_calibration
-        from control.vision.collect import average_images
-        from control.vision.measure import Measurement, make_reference, measure
+        from metatwin.control.vision.calibration import load_calibration
+        from metatwin.control.vision.collect import average_images
+        from metatwin.control.vision.measure import Measurement, make_reference, measure
     except ImportError as exc:
         raise ConfigError(
-            f"measurement.source = 'vision' needs control.vision ({exc}); use measurement.source = 'truth'"
+            f"measurement.source = 'vision' needs metatwin.control.vision ({exc}); use measurement.source = 'truth'"
         ) from None
     if reference_frames < 1:
         raise ConfigError(f"vision measure: reference_frames must be >= 1, got {reference_frames}")

@@ -15,13 +15,13 @@ from typing import Any
 
 import numpy as np
 
-from control.backend import Backend, Frame, Limits
-from control.errors import ConfigError
-from control.feasible import FeasibleSet, feasible_set
-from control.measurement import Measure, truth_measure
-from control.scenario import Scenario
-from twin.actuation.network import build_network
-from twin.samples import Sample, get_sample
+from metatwin.control.feasible import FeasibleSet, feasible_set
+from metatwin.control.measurement import Measure, truth_measure
+from metatwin.control.scenario import Scenario
+from metatwin.core.backend import Backend, Frame, Limits
+from metatwin.core.errors import ConfigError
+from metatwin.core.network import build_network
+from metatwin.core.samples import Sample, get_sample
 
 BACKENDS = ("twin", "hil", "rig")
 
@@ -41,7 +41,7 @@ def scenario_feasible_set(scn: Scenario) -> FeasibleSet:
 
 
 def _camera(scn: Scenario, sample: Sample) -> Any:
-    from twin.cameras import camera_for
+    from metatwin.twin.cameras import camera_for
 
     return camera_for(sample, {f"camera.{k}": str(v) for k, v in scn.camera})
 
@@ -49,9 +49,9 @@ def _camera(scn: Scenario, sample: Sample) -> Any:
 def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
     """The twin of the scenario's sample, with (plant) or without (reference) its perturbation."""
     try:
-        from twin.actuation.field import FieldSpec
-        from twin.backend import open_twin
-        from twin.perturb import Perturbation
+        from metatwin.twin.actuation.field import FieldSpec
+        from metatwin.twin.backend import open_twin
+        from metatwin.twin.perturb import Perturbation
     except ImportError as exc:
         raise ConfigError(f"backend 'twin' is not available ({exc})") from None
     sample = get_sample(scn.sample)
@@ -67,8 +67,8 @@ def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
 
 
 def _sim(scn: Scenario) -> Any:
-    from twin.backend import SimSpec
-    from twin.overrides import apply_overrides
+    from metatwin.core.overrides import apply_overrides
+    from metatwin.twin.backend import SimSpec
 
     return apply_overrides(SimSpec(), {k: str(v) for k, v in scn.sim}, source=f"{scn.path} [sim]")
 
@@ -98,7 +98,7 @@ def open_plant(scn: Scenario, backend: str, rig_address: str = "") -> Backend:
     guard = scenario_feasible_set(scn).current_matrix_ma_per_v
     if backend == "hil":
         try:
-            from rig.hil import open_hil
+            from metatwin.rig.hil import open_hil
         except ImportError as exc:
             raise ConfigError(f"backend 'hil' is not available ({exc})") from None
         twin = open_twin_for(scn, perturbed=True)
@@ -108,7 +108,7 @@ def open_plant(scn: Scenario, backend: str, rig_address: str = "") -> Backend:
         if not rig_address:
             raise ConfigError("--backend rig needs --rig HOST:PORT")
         try:
-            from rig.backend import open_rig
+            from metatwin.rig.backend import open_rig
         except ImportError as exc:
             raise ConfigError(f"backend 'rig' is not available ({exc})") from None
         opts = dict(scn.hil)
@@ -129,13 +129,13 @@ def calibration_for(scn: Scenario, backend: str, out_dir: Path) -> Path:
     """
     dest = out_dir / "calibration.yml"
     try:
-        from control.vision.calibration import load_calibration, save_calibration
+        from metatwin.control.vision.calibration import load_calibration, save_calibration
     except ImportError as exc:
-        raise ConfigError(f"measurement.source = 'vision' needs control.vision ({exc})") from None
+        raise ConfigError(f"measurement.source = 'vision' needs metatwin.control.vision ({exc})") from None
     if scn.measurement.calibration:
         cal = load_calibration(scn.measurement.calibration)
     elif backend in ("twin", "hil"):
-        from control.vision.twin_source import ideal_calibration
+        from metatwin.control.vision.twin_source import ideal_calibration
 
         cal = ideal_calibration(_camera(scn, get_sample(scn.sample)))
     else:
@@ -152,7 +152,7 @@ def make_measure(source: str, scn: Scenario, backend: Backend, calibration: Path
     ``backend``; as the twin's ground truth is relative to the same 0 V state)."""
     if source == "truth":
         return truth_measure
-    from control.measurement import vision_measure
+    from metatwin.control.measurement import vision_measure
 
     if calibration is None:
         raise ConfigError("measurement.source = 'vision' needs a calibration")

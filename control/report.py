@@ -3,7 +3,7 @@
 ``e_i = (u_i - u*_i) / L`` at the nodes (fractions of L, NaN where the node was invalid), their
 max |e| and RMS; and, as in the paper, the 441-point (21 x 21) interpolated surface of the
 measured shape minus that of the target, with its max |e|, RMS and histogram. The surfaces come
-from ``control.vision.surface.interpolate_surface`` (the one interpolation of the project). An
+from ``metatwin.control.vision.surface.interpolate_surface`` (the one interpolation of the project). An
 invalid node is replaced by its target value for the interpolation only (no error is invented
 there), and listed in ``invalid``.
 """
@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from twin.samples import Sample
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Sample
 
 HIST_EDGES = np.linspace(-0.10, 0.10, 41)  # fractions of L, 0.5% bins; the ends collect the tails
 
@@ -58,9 +58,9 @@ def interpolate(sample: Sample, dz_mm: NDArray[np.float64], n: int = 21
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """``(X, Y, Z)`` (n, n) mm: the surface through the node displacements (vision's interpolation)."""
     try:
-        from control.vision.surface import interpolate_surface
+        from metatwin.control.vision.surface import interpolate_surface
     except ImportError as exc:
-        raise ConfigError(f"error report needs control.vision.surface.interpolate_surface ({exc})") from None
+        raise ConfigError(f"error report needs metatwin.control.vision.surface.interpolate_surface ({exc})") from None
     x, y, z = interpolate_surface(sample, np.asarray(dz_mm, dtype=float), n=n)
     return np.asarray(x, dtype=float), np.asarray(y, dtype=float), np.asarray(z, dtype=float)
 

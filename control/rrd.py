@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

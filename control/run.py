@@ -32,20 +32,20 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from control.backend import Backend, Frame
-from control.broyden import run_broyden
-from control.coupling import LinearModel, identify, load_model, save_model
-from control.errors import ConfigError
-from control.evaluate import Evaluation, MeasuredPlant
-from control.experiment import LoopResult, run_experiment
-from control.feasible import FeasibleSet
-from control.inverse import InverseResult, solve_inverse
-from control.log import RunLog
-from control.measurement import Measure
-from control.report import shape_error
-from control.scenario import Scenario
-from control.targets import file_target, shape_target, target_summary
-from twin.samples import Sample, get_sample
+from metatwin.control.broyden import run_broyden
+from metatwin.control.coupling import LinearModel, identify, load_model, save_model
+from metatwin.control.evaluate import Evaluation, MeasuredPlant
+from metatwin.control.experiment import LoopResult, run_experiment
+from metatwin.control.feasible import FeasibleSet
+from metatwin.control.inverse import InverseResult, solve_inverse
+from metatwin.control.log import RunLog
+from metatwin.control.measurement import Measure
+from metatwin.control.report import shape_error
+from metatwin.control.scenario import Scenario
+from metatwin.control.targets import file_target, shape_target, target_summary
+from metatwin.core.backend import Backend, Frame
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Sample, get_sample
 
 
 @dataclass(frozen=True)
@@ -152,7 +152,7 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
     has made the perturbation ``step`` on the rig (:func:`operator_step`); a rig scenario with a
     perturbation and no ``pause`` is refused before anything is opened.
     """
-    from control.plants import (
+    from metatwin.control.plants import (
         calibration_for,
         check_backend,
         make_measure,

@@ -6,7 +6,7 @@ line naming the file, the key, the bad value and what is allowed. The layout::
 
     name = "4x4_magnet_shift"        # default: the file's stem
     description = "..."
-    sample = "4x4"                   # a preset of twin.samples
+    sample = "4x4"                   # a preset of metatwin.core.samples
     seed = 0
     controllers = ["model", "experiment", "hybrid", "broyden"]
     [field]        tesla, angle_deg, model ("uniform" | "magnet"), dx_mm, dy_mm, dtheta_deg
@@ -18,9 +18,9 @@ line naming the file, the key, the bad value and what is allowed. The layout::
     [limits]       min_volts, max_volts, max_current_ma, current_margin
     [experiment]   max_iterations, stop_fraction, fd_step_v
     [broyden]      max_evaluations, stop_fraction, trust_v, min_trust_v, min_step_v
-    [camera]       overrides of twin.cameras.CameraSpec (passed through, checked by the twin)
-    [hil]          keyword options of rig.hil.open_hil
-    [sim]          overrides of twin.backend.SimSpec, e.g. model = "corot" (checked by the twin)
+    [camera]       overrides of metatwin.twin.cameras.CameraSpec (passed through, checked by the twin)
+    [hil]          keyword options of metatwin.rig.hil.open_hil
+    [sim]          overrides of metatwin.twin.backend.SimSpec, e.g. model = "corot" (checked by the twin)
 """
 
 from __future__ import annotations
@@ -31,12 +31,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from control.broyden import BroydenConfig
-from control.config import choice, literal, number, parse_section, set_dotted
-from control.errors import ConfigError
-from control.experiment import ExperimentConfig
-from control.targets import shape_names
-from twin.samples import PRESETS, get_sample
+from metatwin.control.broyden import BroydenConfig
+from metatwin.control.config import choice, literal, number, parse_section, set_dotted
+from metatwin.control.experiment import ExperimentConfig
+from metatwin.control.targets import shape_names
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import PRESETS, get_sample
 
 CONTROLLERS = ("model", "experiment", "hybrid", "broyden")
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from twin.samples import Sample
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Sample
 
 Shape = Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]
 

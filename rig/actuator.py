@@ -15,10 +15,10 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Limits, check_limits
-from control.errors import LimitError
-from rig.amplifier import Amplifier, RigConfig
-from rig.pca9685 import I2CBus, PCA9685Array
+from metatwin.core.backend import Limits, check_limits
+from metatwin.core.errors import LimitError
+from metatwin.rig.amplifier import Amplifier, RigConfig
+from metatwin.rig.pca9685 import I2CBus, PCA9685Array
 
 
 def fit_counts(

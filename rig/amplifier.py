@@ -27,8 +27,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError, LimitError
-from rig.pca9685 import FULL_COUNT, N_CHANNELS, prescale_for
+from metatwin.core.errors import ConfigError, LimitError
+from metatwin.rig.pca9685 import FULL_COUNT, N_CHANNELS, prescale_for
 
 DEFAULT_CALIBRATION = "calibration.toml"
 _VOLT_EPS = 1e-9

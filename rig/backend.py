@@ -1,4 +1,4 @@
-"""The real rig as a :class:`control.backend.Backend`: the link to the Pi plus the two cameras.
+"""The real rig as a :class:`metatwin.core.backend.Backend`: the link to the Pi plus the two cameras.
 
 ``apply`` checks the command (limits, beam currents, calibrated range), sends it, waits the settle
 pause (paper: 0.1 s) and returns the quantised volts the server applied. ``capture`` first asks
@@ -17,11 +17,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Frame, Limits
-from control.errors import ConfigError
-from rig.cameras import CameraSpec, StereoSource, open_stereo, parse_sources
-from rig.client import ClientOptions, RigClient
-from rig.protocol import parse_host_port
+from metatwin.core.backend import Frame, Limits
+from metatwin.core.errors import ConfigError
+from metatwin.rig.cameras import CameraSpec, StereoSource, open_stereo, parse_sources
+from metatwin.rig.client import ClientOptions, RigClient
+from metatwin.rig.protocol import parse_host_port
 
 DEFAULT_SETTLE_S = 0.1
 
@@ -94,7 +94,7 @@ class RigBackend:
 
 def open_cameras(cameras: StereoSource | tuple[CameraSpec, CameraSpec] | str, **camera: Any) -> StereoSource:
     """A stereo source from a source object, a (left, right) pair of :class:`CameraSpec`, or text
-    for :func:`rig.cameras.parse_sources` (a replay folder, or ``LEFT,RIGHT``: device indices,
+    for :func:`metatwin.rig.cameras.parse_sources` (a replay folder, or ``LEFT,RIGHT``: device indices,
     video files, URLs); ``camera``: width, height, fps, exposure for text sources."""
     if isinstance(cameras, str):
         return parse_sources(cameras, **camera)
@@ -147,11 +147,11 @@ def open_rig(
     """Connect to a rig server and return it as a Backend.
 
     ``host_port``: ``"HOST:PORT"`` of ``metatwin rig serve``; ``sample_name``: a preset of
-    :func:`twin.samples.get_sample` (its resistor network gives the current matrix unless
+    :func:`metatwin.core.samples.get_sample` (its resistor network gives the current matrix unless
     ``current_matrix_ma_per_v`` (B, P) is passed, e.g. for a cut beam); ``cameras``: a stereo
-    source, a ``(left, right)`` pair of :class:`~rig.cameras.CameraSpec`, or text (a replay
+    source, a ``(left, right)`` pair of :class:`~metatwin.rig.cameras.CameraSpec`, or text (a replay
     folder, or ``LEFT,RIGHT`` device indices / video files / URLs); ``limits``: default
-    :class:`control.backend.Limits` (0-4 V, 27.5 mA); ``settle_s``: pause after each command (s).
+    :class:`metatwin.core.backend.Limits` (0-4 V, 27.5 mA); ``settle_s``: pause after each command (s).
     ``scenario``: the ``[hil]`` keys of a scenario: ``camera_width``/``camera_height`` (px),
     ``camera_fps``, ``camera_exposure`` (driver units), ``timeout_s``, ``connect_timeout_s``,
     ``retries``, ``backoff_s``, ``backoff_max_s`` (the link), and the HIL-only ``watchdog_ms``,
@@ -161,8 +161,8 @@ def open_rig(
     refuse_unknown(scenario, (*CAMERA_KEYS, *LINK_KEYS, "watchdog_ms", "calibration"))
     host, port = parse_host_port(host_port)
     if current_matrix_ma_per_v is None:
-        from twin.actuation.network import build_network
-        from twin.samples import get_sample
+        from metatwin.core.network import build_network
+        from metatwin.core.samples import get_sample
 
         current_matrix_ma_per_v = build_network(get_sample(sample_name)).current_matrix
     if options is None:

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError, DeviceError
+from metatwin.core.errors import ConfigError, DeviceError
 
 
 @dataclass(frozen=True)

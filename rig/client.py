@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Limits, check_limits
-from control.errors import DeviceError, LimitError
-from rig import protocol
+from metatwin.core.backend import Limits, check_limits
+from metatwin.core.errors import DeviceError, LimitError
+from metatwin.rig import protocol
 
 Connect = Callable[[tuple[str, int], float], socket.socket]
 
@@ -233,7 +233,7 @@ class RigClient:
         return self._request({"type": "ping"})
 
     def status(self) -> dict[str, Any]:
-        """Read-back of the chips' registers (and emulated outputs); see :mod:`rig.protocol`."""
+        """Read-back of the chips' registers (and emulated outputs); see :mod:`metatwin.rig.protocol`."""
         return self._request({"type": "status"})
 
     def holding(self) -> bool:

@@ -29,8 +29,8 @@ from typing import Any
 import smbus2
 import smbus2.smbus2 as _smbus2_impl
 
-from control.errors import ConfigError
-from rig import pca9685 as reg
+from metatwin.core.errors import ConfigError
+from metatwin.rig import pca9685 as reg
 
 GENERAL_CALL = 0x00
 SWRST_BYTE = 0x06

@@ -1,8 +1,8 @@
 """Hardware-in-the-loop: the rig's own code path drives a simulated plant (the twin).
 
-``control`` -> :class:`HilBackend.apply` -> :class:`~rig.client.RigClient` -> TCP on loopback ->
-``python -m rig.server --emulate`` (a separate process) -> :class:`~rig.actuator.Actuator` ->
-:class:`~rig.pca9685.PCA9685` driver -> smbus2 -> emulated PCA9685 registers. The server's
+``control`` -> :class:`HilBackend.apply` -> :class:`~metatwin.rig.client.RigClient` -> TCP on loopback ->
+``python -m metatwin.rig.server --emulate`` (a separate process) -> :class:`~metatwin.rig.actuator.Actuator` ->
+:class:`~metatwin.rig.pca9685.PCA9685` driver -> smbus2 -> emulated PCA9685 registers. The server's
 acknowledgement carries the emulated chips' output-pin duties; through the amplifier calibration
 (the same file the server uses) they become the port voltages applied to the plant, and the
 plant's frames come back as the camera frames. Only the physical parts are replaced: every check,
@@ -17,12 +17,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Backend, Frame, Limits
-from control.errors import ConfigError, DeviceError
-from rig.amplifier import Amplifier, load_config
-from rig.backend import CAMERA_KEYS, LINK_KEYS, client_options, refuse_unknown
-from rig.client import Ack, ClientOptions, RigClient
-from rig.spawn import ServerProcess, start_server
+from metatwin.core.backend import Backend, Frame, Limits
+from metatwin.core.errors import ConfigError, DeviceError
+from metatwin.rig.amplifier import Amplifier, load_config
+from metatwin.rig.backend import CAMERA_KEYS, LINK_KEYS, client_options, refuse_unknown
+from metatwin.rig.client import Ack, ClientOptions, RigClient
+from metatwin.rig.spawn import ServerProcess, start_server
 
 DEFAULT_HIL_WATCHDOG_MS = 10_000.0  # the twin may take seconds to settle and render
 
@@ -139,8 +139,8 @@ def open_hil(
     ``cameras``, ``settle_s`` and ``camera_*`` keys (ignored: in HIL the twin renders the frames
     and settles itself), so that one scenario file serves ``--backend hil`` and ``--backend rig``.
     """
-    from twin.actuation.network import build_network
-    from twin.samples import get_sample
+    from metatwin.core.network import build_network
+    from metatwin.core.samples import get_sample
 
     refuse_unknown(scenario, (*LINK_KEYS, *CAMERA_KEYS, "cameras", "settle_s"))
     if not (isinstance(watchdog_ms, int | float) and not isinstance(watchdog_ms, bool) and watchdog_ms > 0):

@@ -8,7 +8,7 @@ transaction (register pointer + 64 bytes = 65 bytes; SMBus block writes cap at 3
 back for verification.
 
 The driver knows nothing about what the outputs drive: the counts written at initialisation
-(``initial_counts``) are chosen by the caller (:mod:`rig.actuator` passes the safe state).
+(``initial_counts``) are chosen by the caller (:mod:`metatwin.rig.actuator` passes the safe state).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Protocol
 
 from smbus2 import i2c_msg
 
-from control.errors import ConfigError, DeviceError
+from metatwin.core.errors import ConfigError, DeviceError
 
 # ----- registers (datasheet table 4) ---------------------------------------------------------
 MODE1 = 0x00

@@ -14,7 +14,7 @@ from types import TracebackType
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Frame, Limits, check_limits
+from metatwin.core.backend import Frame, Limits, check_limits
 
 
 class RecordingPlant:

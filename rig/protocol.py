@@ -32,7 +32,7 @@ import socket
 import struct
 from typing import Any
 
-from control.errors import DeviceError
+from metatwin.core.errors import DeviceError
 
 VERSION = 1
 MAX_FRAME_BYTES = 64 * 1024
@@ -159,7 +159,7 @@ def peek_seq(message: dict[str, Any]) -> int | None:
 
 def parse_host_port(text: str) -> tuple[str, int]:
     """``HOST:PORT`` (``[v6]:PORT`` for IPv6) into a host and a port number (0 = any free port)."""
-    from control.errors import ConfigError
+    from metatwin.core.errors import ConfigError
 
     host, sep, port = text.rpartition(":")
     if not sep or not host:

@@ -1,7 +1,7 @@
-"""The Pi server: one TCP controller at a time drives the :class:`~rig.actuator.Actuator`.
+"""The Pi server: one TCP controller at a time drives the :class:`~metatwin.rig.actuator.Actuator`.
 
 ``metatwin rig serve --bind HOST:PORT [--watchdog-ms N] [--emulate] [--sample S]`` (or
-``python -m rig.server ...``). Messages are those of :mod:`rig.protocol`. Safety rules:
+``python -m metatwin.rig.server ...``). Messages are those of :mod:`metatwin.rig.protocol`. Safety rules:
 
 - the safe state is written at start-up (the actuator initialises the chips with it), when the
   controller disconnects, when the watchdog expires (no valid message from the controller within
@@ -31,14 +31,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from control.backend import Limits
-from control.errors import DeviceError, LimitError, MetatwinError
-from rig import protocol
-from rig.actuator import Actuator
-from rig.protocol import ProtocolError
+from metatwin.core.backend import Limits
+from metatwin.core.errors import DeviceError, LimitError, MetatwinError
+from metatwin.rig import protocol
+from metatwin.rig.actuator import Actuator
+from metatwin.rig.protocol import ProtocolError
 
 if TYPE_CHECKING:
-    from rig.emulator import EmulatedI2C
+    from metatwin.rig.emulator import EmulatedI2C
 
 MAX_CONNECTIONS = 16
 MAX_SESSION_CHARS = 64
@@ -315,11 +315,11 @@ def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None)
     """Build the actuator from ``args`` and serve until SIGTERM/SIGINT/SIGHUP."""
     import smbus2
 
-    from control.errors import ConfigError
-    from rig.amplifier import load_config
-    from rig.emulator import EmulatedI2C
-    from twin.actuation.network import build_network
-    from twin.samples import get_sample
+    from metatwin.core.errors import ConfigError
+    from metatwin.core.network import build_network
+    from metatwin.core.samples import get_sample
+    from metatwin.rig.amplifier import load_config
+    from metatwin.rig.emulator import EmulatedI2C
 
     if not args.watchdog_ms > 0:
         raise ConfigError(f"--watchdog-ms must be positive, got {args.watchdog_ms}")
@@ -364,7 +364,7 @@ def _keepalive(sock: socket.socket, idle_s: int = 5, interval_s: int = 2, probes
 def emulator_state(bus: EmulatedI2C) -> dict[str, Any]:
     """The emulated chips' state: ``channels`` (counts as programmed), ``outputs`` (output-pin
     duties), ``chips`` (per address: MODE1, MODE2, PRE_SCALE, running) and ``t_s`` (monotonic s)."""
-    from rig import pca9685 as reg
+    from metatwin.rig import pca9685 as reg
 
     with bus.lock:
         return {
@@ -398,8 +398,8 @@ async def _main(server: RigServer, host: str, port: int, announce: Callable[[str
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m rig.server``: the same flags as ``metatwin rig serve``."""
-    parser = argparse.ArgumentParser(prog="python -m rig.server", description="metatwin rig server")
+    """``python -m metatwin.rig.server``: the same flags as ``metatwin rig serve``."""
+    parser = argparse.ArgumentParser(prog="python -m metatwin.rig.server", description="metatwin rig server")
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:

@@ -1,6 +1,6 @@
 """Start the rig server as a separate process (for HIL, the benchmark and tests).
 
-:func:`start_server` runs ``python -m rig.server --bind HOST:0 ...``, waits for its ``listening on``
+:func:`start_server` runs ``python -m metatwin.rig.server --bind HOST:0 ...``, waits for its ``listening on``
 line to learn the port, and returns a :class:`ServerProcess` context manager that stops it with
 SIGTERM (the server then writes the safe state) and kills it if it does not exit in time.
 """
@@ -21,8 +21,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO, Any
 
-from control.backend import Limits
-from control.errors import DeviceError
+from metatwin.core.backend import Limits
+from metatwin.core.errors import DeviceError
 
 _LISTENING = re.compile(r"listening on (\S+):(\d+)")
 
@@ -37,7 +37,7 @@ class ServerProcess:
     state_file: Path | None = None
 
     def state(self) -> dict[str, Any]:
-        """The emulated chips' state as the server last wrote it (see :func:`rig.server.emulator_state`)."""
+        """The emulated chips' state as the server last wrote it (see :func:`metatwin.rig.server.emulator_state`)."""
         if self.state_file is None:
             raise DeviceError("rig server was started without a state file")
         for _ in range(50):  # the file is replaced atomically; retry only a vanishing race on start-up
@@ -88,7 +88,7 @@ def server_command(
     python: str = sys.executable,
 ) -> list[str]:
     """The argv of a server process."""
-    cmd = [python, "-m", "rig.server", "--bind", f"{host}:{port}", "--sample", sample_name,
+    cmd = [python, "-m", "metatwin.rig.server", "--bind", f"{host}:{port}", "--sample", sample_name,
            "--watchdog-ms", repr(float(watchdog_ms)), "--min-volts", repr(limits.min_volts),
            "--max-volts", repr(limits.max_volts), "--max-current-ma", repr(limits.max_current_ma)]
     if emulate:

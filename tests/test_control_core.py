@@ -14,18 +14,25 @@ import scipy.optimize as so
 from scipy.interpolate import RegularGridInterpolator
 from test_control_fake import FakePlant, true_coupling
 
-from control.backend import Limits
-from control.broyden import BroydenConfig, broyden_update, run_broyden
-from control.coupling import LinearModel, identify_central, identify_lsq, identify_sweep, load_model, save_model
-from control.errors import ConfigError
-from control.evaluate import MeasuredPlant
-from control.experiment import ExperimentConfig, central_pair, flat_loss, run_experiment
-from control.feasible import FeasibleSet, feasible_set
-from control.inverse import solve_inverse
-from control.report import format_table, shape_error
-from control.targets import SHAPES, file_target, shape_target, target_summary
-from twin.actuation.network import build_network
-from twin.samples import Sample, get_sample
+from metatwin.control.broyden import BroydenConfig, broyden_update, run_broyden
+from metatwin.control.coupling import (
+    LinearModel,
+    identify_central,
+    identify_lsq,
+    identify_sweep,
+    load_model,
+    save_model,
+)
+from metatwin.control.evaluate import MeasuredPlant
+from metatwin.control.experiment import ExperimentConfig, central_pair, flat_loss, run_experiment
+from metatwin.control.feasible import FeasibleSet, feasible_set
+from metatwin.control.inverse import solve_inverse
+from metatwin.control.report import format_table, shape_error
+from metatwin.control.targets import SHAPES, file_target, shape_target, target_summary
+from metatwin.core.backend import Limits
+from metatwin.core.errors import ConfigError
+from metatwin.core.network import build_network
+from metatwin.core.samples import Sample, get_sample
 
 S4 = get_sample("4x4")
 

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from control.backend import Frame, Limits, check_limits
-from control.measurement import Reading
-from twin.actuation.network import build_network
-from twin.samples import Sample, get_sample
+from metatwin.control.measurement import Reading
+from metatwin.core.backend import Frame, Limits, check_limits
+from metatwin.core.network import build_network
+from metatwin.core.samples import Sample, get_sample
 
 
 def true_coupling(sample: Sample, gain_mm_per_ma: float = 0.12, row_gain: float = 1.0,
@@ -44,7 +44,7 @@ def true_coupling(sample: Sample, gain_mm_per_ma: float = 0.12, row_gain: float 
 
 
 class FakePlant:
-    """A :class:`~control.backend.Backend` with ``u = u_lin - alpha u_lin^3 / s^2`` (mm)."""
+    """A :class:`~metatwin.core.backend.Backend` with ``u = u_lin - alpha u_lin^3 / s^2`` (mm)."""
 
     def __init__(self, sample: Sample | None = None, *, alpha: float = 0.0, scale_mm: float = 2.0,
                  noise_mm: float = 0.0, gain: float = 1.0, seed: int = 0,
@@ -120,7 +120,7 @@ def test_fake_coupling_is_linear_and_only_differences_matter():
 def test_fake_refuses_unsafe_volts():
     import pytest
 
-    from control.errors import LimitError
+    from metatwin.core.errors import LimitError
 
     plant = FakePlant()
     with pytest.raises(LimitError):

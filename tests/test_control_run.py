@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from test_control_fake import FakePlant
 
-from control.log import surface_available
-from control.rrd import has_blueprint, read_rrd
-from control.run import run_scenario, scenario_target
-from control.scenario import load_scenario
-from twin.samples import get_sample
+from metatwin.control.log import surface_available
+from metatwin.control.rrd import has_blueprint, read_rrd
+from metatwin.control.run import run_scenario, scenario_target
+from metatwin.control.scenario import load_scenario
+from metatwin.core.samples import get_sample
 
 ROOT = Path(__file__).resolve().parent.parent
 BASE = ROOT / "scenarios" / "4x4_baseline.toml"
@@ -93,11 +93,11 @@ def test_recording_reads_back_with_its_entities_and_values(fake_run):
 
 def test_recording_is_on_disk_while_the_run_goes(tmp_path):
     """Rows are streamed to the file as they are logged: a crash loses nothing already logged."""
-    from control.backend import Limits
-    from control.evaluate import MeasuredPlant
-    from control.feasible import feasible_set
-    from control.log import RunLog
-    from twin.actuation.network import build_network
+    from metatwin.control.evaluate import MeasuredPlant
+    from metatwin.control.feasible import feasible_set
+    from metatwin.control.log import RunLog
+    from metatwin.core.backend import Limits
+    from metatwin.core.network import build_network
 
     s = get_sample("4x4")
     log = RunLog(tmp_path / "run.rrd", s, ["model"], build_network(s).current_matrix)
@@ -109,7 +109,7 @@ def test_recording_is_on_disk_while_the_run_goes(tmp_path):
         plant.evaluate(np.full(16, 2.0) + 0.1 * k * np.sign(np.arange(16) - 7.5))
     log.rec.flush()
     # read before close: a second process, as after a crash
-    code = ("from control.rrd import read_rrd; import sys; rows = read_rrd(sys.argv[1]); "
+    code = ("from metatwin.control.rrd import read_rrd; import sys; rows = read_rrd(sys.argv[1]); "
             "print(sum(r.entity == '/model/metrics/loss' for r in rows))")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "run.rrd")], capture_output=True,
                          text=True, timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
@@ -121,7 +121,7 @@ def test_recording_is_on_disk_while_the_run_goes(tmp_path):
 def test_cli_run_on_the_twin_prints_the_json_summary(tmp_path):
     """The real path: twin plant and unperturbed reference twin, small budgets, ground truth."""
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "control.cli", "run", str(ROOT / "scenarios" / "2x2_nonlinear.toml"),
+    cmd = [sys.executable, "-m", "metatwin.control.cli", "run", str(ROOT / "scenarios" / "2x2_nonlinear.toml"),
            "--json", "--out", str(out), "--set", "measurement.source=truth",
            "--set", "experiment.max_iterations=1", "--set", "broyden.max_evaluations=3",
            "--set", "model.n_probes=12"]
@@ -141,8 +141,8 @@ def test_on_the_rig_the_operator_perturbs_after_the_reference_and_c(tmp_path):
     """A rig run of a perturbed scenario: C is identified on the intact device first, then the
     device is set to 0 V and the operator is asked for the mass (and the magnet shift); the
     controllers start only after the answer. Without someone to ask, it is refused up front."""
-    from control.errors import ConfigError
-    from control.run import operator_step
+    from metatwin.control.run import operator_step
+    from metatwin.core.errors import ConfigError
 
     scn = load_scenario(ROOT / "scenarios" / "4x4_mass.toml",
                         {"measurement.source": "truth", "controllers": '["model"]',
@@ -166,8 +166,8 @@ def test_on_the_rig_the_operator_perturbs_after_the_reference_and_c(tmp_path):
 def test_the_cli_asks_the_operator_on_stderr_and_refuses_a_closed_stdin(monkeypatch, capsys):
     import io
 
-    from control.cli_control import ask_operator
-    from control.errors import ConfigError
+    from metatwin.control.cli.run import ask_operator
+    from metatwin.core.errors import ConfigError
 
     monkeypatch.setattr(sys, "stdin", io.StringIO("\n"))
     ask_operator("cut beam row1.2 open")

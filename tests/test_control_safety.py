@@ -11,19 +11,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_control_fake import FakePlant
 
-import control.broyden as broyden_mod
-import control.experiment as experiment_mod
-from control.backend import Frame, Limits
-from control.broyden import BroydenConfig, run_broyden
-from control.coupling import identify_central
-from control.errors import MetatwinError
-from control.evaluate import MeasuredPlant
-from control.experiment import ExperimentConfig, run_experiment
-from control.feasible import feasible_set
-from control.inverse import InverseResult
-from control.targets import shape_target
-from twin.actuation.network import build_network
-from twin.samples import get_sample
+import metatwin.control.broyden as broyden_mod
+import metatwin.control.experiment as experiment_mod
+from metatwin.control.broyden import BroydenConfig, run_broyden
+from metatwin.control.coupling import identify_central
+from metatwin.control.evaluate import MeasuredPlant
+from metatwin.control.experiment import ExperimentConfig, run_experiment
+from metatwin.control.feasible import feasible_set
+from metatwin.control.inverse import InverseResult
+from metatwin.control.targets import shape_target
+from metatwin.core.backend import Frame, Limits
+from metatwin.core.errors import MetatwinError
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
 
 S4 = get_sample("4x4")
 A = build_network(S4).current_matrix

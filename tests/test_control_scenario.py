@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from control.cli import main
-from control.errors import ConfigError
-from control.scenario import CONTROLLERS, load_scenario
+from metatwin.control.cli import main
+from metatwin.control.scenario import CONTROLLERS, load_scenario
+from metatwin.core.errors import ConfigError
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 BASE = SCENARIOS / "4x4_baseline.toml"
@@ -100,7 +100,7 @@ def test_rig_backend_without_address_is_refused_before_anything_is_written(capsy
 
 
 def test_sim_table_selects_the_twin_model_and_bad_sim_keys_name_the_file(tmp_path):
-    from control.plants import _sim
+    from metatwin.control.plants import _sim
 
     scn = load_scenario(BASE, {"sim.model": "corot", "sim.piece_mm": "1.5"})
     sim = _sim(scn)

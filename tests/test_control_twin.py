@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from control.plants import TruthOnly, open_twin_for
-from control.run import run_scenario
-from control.scenario import load_scenario
+from metatwin.control.plants import TruthOnly, open_twin_for
+from metatwin.control.run import run_scenario
+from metatwin.control.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -27,10 +27,10 @@ def run_truth(name: str, tmp_path: Path, **overrides: str) -> dict[str, dict]:
 
 
 def test_reference_twin_has_no_perturbation_and_the_plant_has_it(monkeypatch):
-    import twin.backend
+    import metatwin.twin.backend
 
     opened: list[dict] = []
-    monkeypatch.setattr(twin.backend, "open_twin", lambda sample, **kw: opened.append(kw) or kw)
+    monkeypatch.setattr(metatwin.twin.backend, "open_twin", lambda sample, **kw: opened.append(kw) or kw)
     scn = load_scenario(SCENARIOS / "4x4_magnet_shift.toml", {"perturbation.cut": "row1.2",
                                                                "perturbation.mass_mg": "1.0",
                                                                "perturbation.mass_beam": "row2.1"})
@@ -95,7 +95,7 @@ def test_a_mass_added_after_the_reference_counts_its_sag(tmp_path):
     """``perturbation.after_reference`` (the default): the plant's truth is measured from the
     intact sample's 0 V state, so at 0 V the mass's sag shows; without it, the plant's own 0 V
     state is the zero. The magnet shift (no current at 0 V) keeps the plant's own zero."""
-    from control.plants import perturb_after_reference
+    from metatwin.control.plants import perturb_after_reference
 
     over = {"measurement.source": "truth", "perturbation.mass_mg": "0.5", "perturbation.mass_beam": "row0.1"}
     for after in (True, False):

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from control.backend import Limits
-from control.errors import ConfigError, LimitError
-from rig.actuator import Actuator, fit_counts
-from rig.amplifier import ChannelCalibration, load_config, parse_config
-from rig.emulator import EmulatedI2C
-from twin.actuation.network import build_network
-from twin.samples import get_sample
+from metatwin.core.backend import Limits
+from metatwin.core.errors import ConfigError, LimitError
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.rig.actuator import Actuator, fit_counts
+from metatwin.rig.amplifier import ChannelCalibration, load_config, parse_config
+from metatwin.rig.emulator import EmulatedI2C
 
 STEP_V = 6.0 / 4096
 

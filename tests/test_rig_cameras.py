@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from control.errors import ConfigError, DeviceError
-from rig.backend import open_cameras
-from rig.cameras import CameraSpec, FolderReplay, StereoCamera, open_stereo, open_video_replay, parse_sources
+from metatwin.core.errors import ConfigError, DeviceError
+from metatwin.rig.backend import open_cameras
+from metatwin.rig.cameras import CameraSpec, FolderReplay, StereoCamera, open_stereo, open_video_replay, parse_sources
 
 
 class Clock:

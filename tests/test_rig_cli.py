@@ -10,9 +10,9 @@ import sys
 
 import pytest
 
-from control.cli import main
+from metatwin.control.cli import main
 
-CLI = [sys.executable, "-c", "import sys; from control.cli import main; sys.exit(main())"]
+CLI = [sys.executable, "-c", "import sys; from metatwin.control.cli import main; sys.exit(main())"]
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
@@ -57,7 +57,7 @@ def test_serve_status_and_sigterm_through_the_metatwin_command(tmp_path):
         (["rig", "serve", "--emulate", "--bind", "localhost"], "address 'localhost': expected HOST:PORT"),
         (["rig", "serve", "--state-file", "x.json"], None),  # hardware path: no /dev/i2c-1 here, or --emulate
         (["rig", "status", "--rig", "127.0.0.1:1"], "rig link: cannot connect to 127.0.0.1:1"),
-        (["rig", "bench", "--n", "3"], "--n must be at least 20, got 3"),
+        (["bench", "rig", "--n", "3"], "--n must be at least 20, got 3"),
     ],
 )
 def test_errors_are_one_line_and_exit_code_2(args, message, capsys):

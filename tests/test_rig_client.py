@@ -10,13 +10,13 @@ import time
 import numpy as np
 import pytest
 
-from control.backend import Limits
-from control.errors import DeviceError, LimitError
-from rig import protocol
-from rig.client import ClientOptions, RigClient
-from rig.spawn import start_server
-from twin.actuation.network import build_network
-from twin.samples import get_sample
+from metatwin.core.backend import Limits
+from metatwin.core.errors import DeviceError, LimitError
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.rig import protocol
+from metatwin.rig.client import ClientOptions, RigClient
+from metatwin.rig.spawn import start_server
 
 MATRIX = build_network(get_sample("4x4")).current_matrix
 WELCOME = {"type": "welcome", "version": 1, "role": "controller", "sample": "4x4", "n_ports": 16,

@@ -19,14 +19,14 @@ import cv2
 import numpy as np
 import pytest
 
-from control.backend import Limits
-from control.errors import DeviceError
-from rig.client import ClientOptions, RigClient
-from rig.hil import open_hil
-from rig.plants import RecordingPlant
-from rig.spawn import start_server
-from twin.actuation.network import build_network
-from twin.samples import get_sample
+from metatwin.core.backend import Limits
+from metatwin.core.errors import DeviceError
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.rig.client import ClientOptions, RigClient
+from metatwin.rig.hil import open_hil
+from metatwin.rig.plants import RecordingPlant
+from metatwin.rig.spawn import start_server
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "4x4_baseline.toml"
@@ -38,7 +38,7 @@ SAFE = [4096] * 16
 
 
 def metatwin(*args: str, timeout: float = 240) -> subprocess.CompletedProcess[str]:
-    cmd = [sys.executable, "-c", "import sys; from control.cli import main; sys.exit(main())", *args]
+    cmd = [sys.executable, "-c", "import sys; from metatwin.control.cli import main; sys.exit(main())", *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
@@ -49,9 +49,9 @@ def sets(*extra: str) -> list[str]:
 @pytest.fixture(scope="module")
 def twin():
     """One twin of the (unperturbed) scenario: the direct plant, the reference, the flat scene."""
-    from control.plants import open_twin_for
-    from control.scenario import load_scenario
-    from twin.overrides import parse_assignments
+    from metatwin.control.plants import open_twin_for
+    from metatwin.control.scenario import load_scenario
+    from metatwin.core.overrides import parse_assignments
 
     with open_twin_for(load_scenario(SCENARIO, parse_assignments(SETS)), perturbed=False) as t:
         yield t
@@ -60,10 +60,10 @@ def twin():
 @pytest.fixture(scope="module")
 def direct(tmp_path_factory, twin):
     """The direct twin loop; its identified model and a flat stereo pair."""
-    from control.plants import calibration_for
-    from control.run import run_scenario
-    from control.scenario import load_scenario
-    from twin.overrides import parse_assignments
+    from metatwin.control.plants import calibration_for
+    from metatwin.control.run import run_scenario
+    from metatwin.control.scenario import load_scenario
+    from metatwin.core.overrides import parse_assignments
 
     folder = tmp_path_factory.mktemp("direct")
     scn = load_scenario(SCENARIO, parse_assignments(SETS))
@@ -85,11 +85,11 @@ def rows(summary: dict) -> dict[str, dict]:
 
 
 def test_hil_reaches_the_same_result_as_the_direct_twin_loop(direct, twin):
-    """``--backend hil`` as ``metatwin run`` opens it (control.plants -> rig.hil: a server process,
+    """``--backend hil`` as ``metatwin run`` opens it (metatwin.control.plants -> metatwin.rig.hil: a server process,
     the client, the emulated chips), on a fresh twin plant; the model comes from the direct run."""
-    from control.run import run_scenario
-    from control.scenario import load_scenario
-    from twin.overrides import parse_assignments
+    from metatwin.control.run import run_scenario
+    from metatwin.control.scenario import load_scenario
+    from metatwin.core.overrides import parse_assignments
 
     scn = load_scenario(SCENARIO, parse_assignments([*SETS, f"model.file={direct['model']}"]))
     hil = run_scenario(scn, backend="hil", out_dir=direct["folder"] / "hil", progress=None, reference=twin).summary
@@ -178,7 +178,7 @@ def test_hil_backend_routes_commands_through_the_emulated_chip_and_resends_after
 
 
 def test_rig_backend_resends_after_a_watchdog_trip(direct, tmp_path):
-    from rig.backend import open_rig
+    from metatwin.rig.backend import open_rig
 
     with start_server("4x4", watchdog_ms=200, state_file=tmp_path / "s.json", stderr=subprocess.DEVNULL) as srv:
         rig = open_rig(srv.address, "4x4", str(direct["replay"]), settle_s=0.0,
@@ -189,6 +189,6 @@ def test_rig_backend_resends_after_a_watchdog_trip(direct, tmp_path):
             assert srv.state()["outputs"] == SAFE
             frame = rig.capture()
             assert rig.resends == 1 and np.all(frame.volts == applied)
-            assert srv.state()["outputs"] == list(rig.client.last_ack.counts) != SAFE
+            assert srv.state()["outputs"] == list(metatwin.rig.client.last_ack.counts) != SAFE
             assert frame.left.shape[2] == 3 and frame.truth_dz_mm is None
         assert srv.state()["outputs"] == SAFE

@@ -7,7 +7,7 @@ import pkgutil
 import subprocess
 import sys
 
-import rig
+import metatwin.rig
 
 HEAVY = ("mujoco", "cv2", "rerun", "magpylib")
 
@@ -19,17 +19,17 @@ def _imported_after(code: str) -> dict[str, bool]:
 
 
 def test_no_rig_module_imports_mujoco():
-    names = sorted(m.name for m in pkgutil.iter_modules(rig.__path__))
+    names = sorted(m.name for m in pkgutil.iter_modules(metatwin.rig.__path__))
     assert {"pca9685", "emulator", "server", "client", "hil", "backend", "bench"} <= set(names)
-    loaded = _imported_after("\n".join(f"import rig.{n}" for n in names))
+    loaded = _imported_after("\n".join(f"import metatwin.rig.{n}" for n in names))
     assert not loaded["mujoco"], "a rig module imported mujoco"
     assert not loaded["rerun"] and not loaded["magpylib"]
 
 
 def test_the_pi_server_needs_neither_opencv_nor_mujoco():
-    # what `python -m rig.server` and `metatwin rig serve` load before serving (the Pi has smbus2 and numpy)
-    code = ("import rig.server, rig.actuator, rig.emulator, rig.amplifier, rig.cli_rig\n"
-            "import twin.actuation.network, twin.samples\n"
-            "from control.cli import build_parser\nbuild_parser()")
+    # what `python -m metatwin.rig.server` and `metatwin rig serve` load before serving (the Pi has smbus2 and numpy)
+    code = ("import metatwin.rig.server, metatwin.rig.actuator, metatwin.rig.emulator, metatwin.rig.amplifier\n"
+            "import metatwin.control.cli.rig, metatwin.core.network, metatwin.core.samples\n"
+            "from metatwin.control.cli import build_parser\nbuild_parser()")
     loaded = _imported_after(code)
     assert not any(loaded.values()), loaded

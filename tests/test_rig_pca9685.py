@@ -9,10 +9,10 @@ import types
 import pytest
 from smbus2 import i2c_msg
 
-from control.errors import ConfigError, DeviceError
-from rig import pca9685 as reg
-from rig.emulator import EmulatedI2C, Pca9685Model
-from rig.pca9685 import PCA9685, PCA9685Array, decode_count, encode_count, prescale_for
+from metatwin.core.errors import ConfigError, DeviceError
+from metatwin.rig import pca9685 as reg
+from metatwin.rig.emulator import EmulatedI2C, Pca9685Model
+from metatwin.rig.pca9685 import PCA9685, PCA9685Array, decode_count, encode_count, prescale_for
 
 
 class FakeClock:

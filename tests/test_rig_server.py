@@ -19,14 +19,14 @@ import time
 import numpy as np
 import pytest
 
-from control.backend import Limits
-from control.errors import DeviceError, LimitError
-from rig import pca9685 as reg
-from rig import protocol
-from rig.client import ClientOptions, RigClient
-from rig.spawn import start_server
-from twin.actuation.network import build_network
-from twin.samples import get_sample
+from metatwin.core.backend import Limits
+from metatwin.core.errors import DeviceError, LimitError
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.rig import pca9685 as reg
+from metatwin.rig import protocol
+from metatwin.rig.client import ClientOptions, RigClient
+from metatwin.rig.spawn import start_server
 
 MATRIX = build_network(get_sample("4x4")).current_matrix
 SAFE = [4096] * 16
@@ -124,10 +124,10 @@ def test_killing_the_client_drives_the_safe_state_at_once(tmp_path):
     script = textwrap.dedent("""
         import sys, time
         import numpy as np
-        from control.backend import Limits
-        from rig.client import RigClient
-        from twin.actuation.network import build_network
-        from twin.samples import get_sample
+        from metatwin.core.backend import Limits
+        from metatwin.rig.client import RigClient
+        from metatwin.core.network import build_network
+        from metatwin.core.samples import get_sample
         m = build_network(get_sample("4x4")).current_matrix
         c = RigClient("127.0.0.1", int(sys.argv[1]), m, Limits())
         c.set_volts(np.full(16, 1.2))
@@ -200,7 +200,7 @@ def test_bind_failure_is_one_line_and_leaves_the_safe_state(tmp_path):
         taken.listen()
         port = taken.getsockname()[1]
         state = tmp_path / "s.json"
-        cmd = [sys.executable, "-m", "rig.server", "--bind", f"127.0.0.1:{port}", "--emulate",
+        cmd = [sys.executable, "-m", "metatwin.rig.server", "--bind", f"127.0.0.1:{port}", "--emulate",
                "--state-file", str(state)]
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
@@ -425,7 +425,7 @@ def in_process(emu, act, log, *conversations):
     own connection (one reply read after each); returns the replies and the outputs after each."""
     import asyncio
 
-    from rig.server import RigServer
+    from metatwin.rig.server import RigServer
 
     server = RigServer(act, sample_name="4x4", port_names=get_sample("4x4").port_names, watchdog_s=60.0,
                        outputs=emu.output_counts, log=log)
@@ -460,9 +460,9 @@ def in_process(emu, act, log, *conversations):
 
 @pytest.fixture
 def emu_actuator():
-    from rig.actuator import Actuator
-    from rig.amplifier import load_config
-    from rig.emulator import EmulatedI2C
+    from metatwin.rig.actuator import Actuator
+    from metatwin.rig.amplifier import load_config
+    from metatwin.rig.emulator import EmulatedI2C
 
     with EmulatedI2C([0x40]) as emu:
         bus = emu.smbus()

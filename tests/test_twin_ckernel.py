@@ -1,4 +1,4 @@
-"""The compiled C kernels (``twin.statics.ckernel``) against the JAX functions they are made from.
+"""The compiled C kernels (``metatwin.twin.statics.ckernel``) against the JAX functions they are made from.
 
 The generator evaluates a jaxpr on symbolic scalars and writes C; every primitive rule it has is
 exercised by a small function here, and the corotational energy's kernels must equal JAX's to
@@ -13,10 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from twin.actuation.field import FieldSpec
-from twin.samples import get_sample
-from twin.statics import ckernel, corot
-from twin.statics.corot_solver import build_corot
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.statics import ckernel, corot
+from metatwin.twin.statics.corot_solver import build_corot
 
 HAVE_CC = ckernel._compiler() is not None
 

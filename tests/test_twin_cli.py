@@ -6,11 +6,11 @@ import mujoco
 import numpy as np
 import pytest
 
-from control.cli import main
+from metatwin.control.cli import main
 
 
 def _run(*args):
-    return subprocess.run([sys.executable, "-m", "control.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "metatwin.control.cli", *args], capture_output=True, text=True,
                           timeout=300)
 
 
@@ -106,7 +106,7 @@ def test_set_cuts_beams_by_name(capsys):
 def test_bench_twin_json_has_the_issues_keys(capsys):
     """``metatwin bench twin --json`` (here one drive per size: a smoke test, not a timing)
     prints the issue's medians and says which kernels ran."""
-    from twin import bench
+    from metatwin.twin import bench
 
     assert bench.main(json_out=True, repeats=1) == 0
     out = json.loads(capsys.readouterr().out)
@@ -119,7 +119,7 @@ def test_response_out_writes_its_json_and_a_rerun_recording_that_reads_back(tmp_
     """``metatwin response --out DIR``: DIR/response.json (the --json output) and DIR/response.rrd
     with every node's height at every sample on the ``time`` timeline, the moving nodes and the
     quasi-static equilibrium, and the summary."""
-    from control.rrd import has_blueprint, read_rrd
+    from metatwin.control.rrd import has_blueprint, read_rrd
 
     out_dir = tmp_path / "resp"
     assert main(["response", "--sample", "2x2-nonlinear", "--volts", "2,2,0,0,0,0,0,0", "--duration-ms", "5",

@@ -1,4 +1,4 @@
-"""The corotational piece model (``twin.statics.corot`` / ``pieces``) against independent references.
+"""The corotational piece model (``metatwin.twin.statics.corot`` / ``pieces``) against independent references.
 
 - rigid motions of every piece, however large, cost no strain energy;
 - in the small-load limit it equals the linear condensation (linear elasticity);
@@ -16,13 +16,13 @@ import pytest
 import scipy.sparse.linalg as spla
 from scipy.spatial.transform import Rotation
 
-from twin.actuation.field import FieldSpec
-from twin.actuation.lorentz import MA_MM_T_TO_MN
-from twin.fidelity import beam_currents_for
-from twin.pose import piece_displacements
-from twin.samples import get_sample
-from twin.statics import corot
-from twin.statics.corot_solver import Assembler, build_corot, element_loads, solve_static
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.actuation.lorentz import MA_MM_T_TO_MN
+from metatwin.twin.pose import piece_displacements
+from metatwin.twin.statics import corot
+from metatwin.twin.statics.corot_solver import Assembler, build_corot, element_loads, solve_static
+from validation.fidelity import beam_currents_for
 
 
 @pytest.fixture(scope="module")
@@ -139,14 +139,14 @@ def test_path_following_solve_one_beam_flat_equals_warm_and_the_4x4_reaches_the_
     again = solve_static(red, cur, flat.q)  # settled: a solve from the answer does not move it
     assert np.abs(again.q - flat.q)[red.node_dof.ravel()].max() < 1e-7 and warm.iterations < flat.iterations
     # the tangent kept from the solve that ended at the start makes the first step a chord step
-    from twin.statics.solver import TangentCache
+    from metatwin.twin.statics.solver import TangentCache
 
     cache = TangentCache()
     half = solve_static(red, cur * 0.5, cache=cache)
     bare, kept = solve_static(red, cur * 0.55, half.q), solve_static(red, cur * 0.55, half.q, cache=cache)
     assert np.abs(kept.q - bare.q).max() < 1e-9 and kept.iterations < bare.iterations
 
-    from twin.actuation.network import build_network
+    from metatwin.core.network import build_network
 
     s4 = get_sample("4x4")
     red4 = build_corot(s4, FieldSpec(), piece_mm=1.4)
@@ -162,8 +162,8 @@ def test_solve_ends_on_a_stable_equilibrium_the_same_from_flat_and_from_rest():
     """On the 2x2 at W0 = S0 = 1.5 V the load path from flat passes bifurcations of the legs'
     out-of-plane states; Newton alone would follow the branch that turns unstable (3 negative
     eigenvalues at its end). The solve leaves such branches downhill, so its answer is a minimum."""
-    from twin.actuation.network import build_network
-    from twin.statics.corot_solver import _unstable_direction
+    from metatwin.core.network import build_network
+    from metatwin.twin.statics.corot_solver import _unstable_direction
 
     s = get_sample("2x2-nonlinear")
     red = build_corot(s, FieldSpec())
@@ -183,8 +183,8 @@ def test_solve_ends_on_a_stable_equilibrium_the_same_from_flat_and_from_rest():
 
 
 def test_twin_backend_runs_the_corotational_model_and_renders_it():
-    from control.errors import ConfigError
-    from twin.backend import SimSpec, open_twin
+    from metatwin.core.errors import ConfigError
+    from metatwin.twin.backend import SimSpec, open_twin
 
     s = get_sample("2x2-nonlinear")
     with open_twin(s, sim=SimSpec(model="corot", piece_mm=1.5)) as twin:
@@ -202,10 +202,9 @@ def test_load_path_rest_makes_the_shape_a_function_of_the_volts():
     "Load-path dependence"): at W0 = S0 = 3 V the default warm settle ends in another state after
     other drives than straight from 0 V; with ``sim.load_path = "rest"`` every settle starts from
     the 0 V state, so the answer depends on the volts alone. Bad values are refused."""
-    from control.errors import ConfigError
-    from twin.actuation.network import build_network
-    from twin.backend import SimSpec, open_twin
-    from twin.fidelity import random_drive
+    from metatwin.core.errors import ConfigError
+    from metatwin.core.network import build_network, random_drive
+    from metatwin.twin.backend import SimSpec, open_twin
 
     s = get_sample("2x2-nonlinear")
     a = build_network(s).current_matrix
@@ -230,10 +229,10 @@ def test_load_path_rest_makes_the_shape_a_function_of_the_volts():
 
 
 def test_node_compliance_is_the_settled_response_to_a_small_vertical_force():
-    """``twin.fidelity.node_compliance`` against the model itself: Newton's method on the 2x2's
+    """``validation.fidelity.node_compliance`` against the model itself: Newton's method on the 2x2's
     equilibrium with a small extra vertical force on node n0_0 moves it by compliance x force."""
-    from twin.actuation.network import build_network
-    from twin.fidelity import SLACK_DRIVE_2X2, node_compliance
+    from metatwin.core.network import build_network
+    from validation.fidelity import SLACK_DRIVE_2X2, node_compliance
 
     s = get_sample("2x2-nonlinear")
     volts = list(SLACK_DRIVE_2X2)

@@ -4,12 +4,12 @@ time step, oscillates at the eigen-frequency when undamped, and rises within the
 import numpy as np
 import pytest
 
-from control.errors import ConfigError
-from twin.actuation.field import FieldSpec
-from twin.actuation.network import build_network
-from twin.dynamics import Damping, first_frequency_hz, step_response
-from twin.samples import get_sample
-from twin.statics.solver import Assembler, build_reduced, element_loads, solve_static
+from metatwin.core.errors import ConfigError
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.dynamics import Damping, first_frequency_hz, step_response
+from metatwin.twin.statics.solver import Assembler, build_reduced, element_loads, solve_static
 
 
 @pytest.fixture(scope="module")
@@ -67,12 +67,12 @@ def test_bad_damping_is_a_one_line_error():
         Damping(zeta=-0.1)
 
 
-# --- the corotational model (the twin's default): twin.dynamics_corot -------------------------
+# --- the corotational model (the twin's default): metatwin.twin.dynamics_corot -------------------------
 
 
 @pytest.fixture(scope="module")
 def four_corot(four):
-    from twin.statics.corot_solver import build_corot
+    from metatwin.twin.statics.corot_solver import build_corot
 
     return build_corot(get_sample("4x4"), FieldSpec()), four[1]
 
@@ -82,11 +82,11 @@ def test_lumped_masses_hold_the_sample_mass_and_give_the_fine_mesh_first_frequen
     unloaded 1x8 beams' first mode equals that of the fine linear frame mesh with its own vertex
     masses (``linear_first_frequency_hz``, ds 0.1 mm; an independent assembly) within 1%, as does
     the superelements' with their Guyan mass."""
-    from twin.dynamics_corot import first_frequency_hz as corot_f1
-    from twin.dynamics_corot import lumped_mass_mg
-    from twin.statics import corot_solver
-    from twin.statics.linear_mesh import linear_first_frequency_hz
-    from twin.statics.superelement import line_mass_mg_per_mm, segment_points
+    from metatwin.twin.dynamics_corot import first_frequency_hz as corot_f1
+    from metatwin.twin.dynamics_corot import lumped_mass_mg
+    from metatwin.twin.statics import corot_solver
+    from metatwin.twin.statics.linear_mesh import linear_first_frequency_hz
+    from metatwin.twin.statics.superelement import line_mass_mg_per_mm, segment_points
 
     s = get_sample("1x8-beams")
     red = corot_solver.build_corot(s, FieldSpec(), gravity=False)
@@ -113,7 +113,7 @@ def test_corotational_step_response_ends_on_the_static_equilibrium_and_rises_wit
     """4x4, W0 and S0 stepped 0 -> 2 V, zeta = 0.3: the motion comes to rest on the statics'
     equilibrium (the quasi-static path from the same start) and is 90% up and within 5% inside
     the paper's 0.07 s."""
-    from twin.statics import corot_solver
+    from metatwin.twin.statics import corot_solver
 
     red, cur = four_corot
     r = step_response(red, np.zeros_like(cur), cur, duration_ms=150, dt_ms=0.25)
@@ -128,7 +128,7 @@ def test_corotational_step_response_ends_on_the_static_equilibrium_and_rises_wit
 
 def test_corotational_step_response_does_not_depend_on_the_time_step():
     s = get_sample("2x2-nonlinear")
-    from twin.statics.corot_solver import build_corot
+    from metatwin.twin.statics.corot_solver import build_corot
 
     red = build_corot(s, FieldSpec())
     v = np.zeros(s.n_ports)
@@ -142,9 +142,9 @@ def test_corotational_step_response_does_not_depend_on_the_time_step():
 
 
 def test_corotational_undamped_small_step_oscillates_at_the_first_eigenfrequency():
-    from twin.dynamics_corot import first_frequency_hz as corot_f1
-    from twin.dynamics_corot import lumped_mass_mg
-    from twin.statics import corot_solver
+    from metatwin.twin.dynamics_corot import first_frequency_hz as corot_f1
+    from metatwin.twin.dynamics_corot import lumped_mass_mg
+    from metatwin.twin.statics import corot_solver
 
     red = corot_solver.build_corot(get_sample("1x8-beams"), FieldSpec(), gravity=False)
     peak, cur = _undamped_frequency_hz(red, 100)

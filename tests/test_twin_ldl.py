@@ -1,10 +1,10 @@
-"""The tangents' fixed-pattern assembly and LDL' factorisations (``twin.statics.ldl``) against
+"""The tangents' fixed-pattern assembly and LDL' factorisations (``metatwin.twin.statics.ldl``) against
 SciPy's COO assembly, dense solves and eigenvalues."""
 
 import numpy as np
 import scipy.sparse as sp
 
-from twin.statics.ldl import Factors, Pattern
+from metatwin.twin.statics.ldl import Factors, Pattern
 
 
 def _random_system(rng, n=60, m=400):

@@ -12,13 +12,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin.actuation.field import FieldSpec
-from twin.actuation.network import build_network
-from twin.models.device import device_xml
-from twin.reference import FineModel, FineSettings
-from twin.samples import get_sample
-from twin.statics.linear_mesh import linear_node_dz_mm
-from twin.statics.solver import build_reduced, solve_static
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.models.device import device_xml
+from metatwin.twin.statics.linear_mesh import linear_node_dz_mm
+from metatwin.twin.statics.solver import build_reduced, solve_static
+from validation.reference import FineModel, FineSettings
 
 DRIVES_2X2 = ((1.0, 0, 0, 0, 1.0, 0, 0, 0), (1.0, 0, 0, 1.0, 0, 0, 0, 0))  # W0 = S0, W0 = E1 (shape)
 

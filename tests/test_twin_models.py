@@ -2,12 +2,12 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin.backend import open_twin
-from twin.cameras import default_camera
-from twin.models.device import build_device
-from twin.models.scene import add_scene
-from twin.perturb import Perturbation
-from twin.samples import PRESETS, get_sample
+from metatwin.core.samples import PRESETS, get_sample
+from metatwin.twin.backend import open_twin
+from metatwin.twin.cameras import default_camera
+from metatwin.twin.models.device import build_device
+from metatwin.twin.models.scene import add_scene
+from metatwin.twin.perturb import Perturbation
 
 
 def _step_without_warning(spec, steps=3):
@@ -45,7 +45,7 @@ def test_twin_frame_truth_and_nodes_follow_the_fast_model():
         twin.apply(v)
         frame = twin.capture()
         model, data = twin.mujoco_model()
-        from twin.models.device import build_device as _bd
+        from metatwin.twin.models.device import build_device as _bd
 
         _, layout = _bd(s, twin.sim.render_ds_mm)
         xyz = np.array([data.xpos[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b)]
@@ -56,7 +56,7 @@ def test_twin_frame_truth_and_nodes_follow_the_fast_model():
 
 
 def test_twin_refuses_out_of_limit_volts_and_keeps_state():
-    from control.errors import LimitError
+    from metatwin.core.errors import LimitError
 
     s = get_sample("4x4")
     twin = open_twin(s, perturbation=Perturbation(cut=("row1.2",)))

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from twin.actuation.network import beam_resistances_ohm, build_network
-from twin.samples import PRESETS, get_sample
+from metatwin.core.network import beam_resistances_ohm, build_network
+from metatwin.core.samples import PRESETS, get_sample
 
 
 def _slow_reference(sample, volts, cut=()):

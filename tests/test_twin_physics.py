@@ -3,13 +3,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from twin.actuation.field import FieldSpec, field_at
-from twin.actuation.lorentz import edge_forces_mn
-from twin.actuation.network import build_network
-from twin.samples import get_sample
-from twin.statics.frame import Section, chain_stiffness
-from twin.statics.solver import build_reduced, solve_static
-from twin.statics.superelement import condense
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec, field_at
+from metatwin.twin.actuation.lorentz import edge_forces_mn
+from metatwin.twin.statics.frame import Section, chain_stiffness
+from metatwin.twin.statics.solver import build_reduced, solve_static
+from metatwin.twin.statics.superelement import condense
 
 
 def test_lorentz_sign_flips_with_current_and_field_and_vanishes_parallel():
@@ -106,7 +106,7 @@ def test_the_2x2_nonlinear_sample_stiffens_and_defeats_a_linear_fit():
     """The issue's linearity check, on the default (corotational) model: u = C V fitted on random
     drives leaves a clearly larger error on the 2x2 than on the 4x4 (2.0% of L, slow test below);
     the 2x2's response to one drive direction stiffens ~3x over the range."""
-    from twin.fidelity import linearity, response_curve
+    from validation.fidelity import linearity, response_curve
 
     lin = linearity("2x2-nonlinear", n_fit=20, n_test=10, piece_mm=0.7)
     assert lin["unsettled_drives"] == 0 and lin["max_abs_u_over_l"] > 0.2
@@ -118,7 +118,7 @@ def test_the_2x2_nonlinear_sample_stiffens_and_defeats_a_linear_fit():
 
 @pytest.mark.slow
 def test_the_4x4_is_nearly_linear_over_the_papers_range_and_the_2x2_is_not():
-    from twin.fidelity import linearity
+    from validation.fidelity import linearity
 
     four = linearity("4x4", n_fit=40, n_test=20, piece_mm=0.7)
     two = linearity("2x2-nonlinear", n_fit=40, n_test=20, piece_mm=0.7)

@@ -18,9 +18,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from control.errors import MetatwinError
-from control.vision.board import BoardSpec, detect_corners
-from control.vision.calibration import (
+from metatwin.control.vision.board import BoardSpec, detect_corners
+from metatwin.control.vision.calibration import (
     CalibrationLimits,
     StereoCalibration,
     calibrate_stereo,
@@ -28,13 +27,14 @@ from control.vision.calibration import (
     load_calibration,
     save_calibration,
 )
-from control.vision.collect import average_images
-from control.vision.measure import make_reference, measure
-from control.vision.twin_source import board_poses, ideal_calibration, render_board_pairs
-from twin.cameras import CameraSpec, default_camera
-from twin.models.scene import marker_rig_spec, node_positions, set_node_positions
-from twin.render import StereoRenderer
-from twin.samples import get_sample
+from metatwin.control.vision.collect import average_images
+from metatwin.control.vision.measure import make_reference, measure
+from metatwin.control.vision.twin_source import board_poses, ideal_calibration, render_board_pairs
+from metatwin.core.errors import MetatwinError
+from metatwin.core.samples import get_sample
+from metatwin.twin.cameras import CameraSpec, default_camera
+from metatwin.twin.models.scene import marker_rig_spec, node_positions, set_node_positions
+from metatwin.twin.render import StereoRenderer
 
 SAMPLE = get_sample("4x4")
 N_POSES = 20
@@ -115,7 +115,7 @@ def test_the_world_frame_never_flips(camera: CameraSpec, pairs: list[tuple[np.nd
     order, so the board pose solved from them is the true one (not mirrored, not turned 180°)."""
     ideal = ideal_calibration(camera)
     poses = board_poses(SAMPLE, camera, N_POSES, np.random.default_rng(0))
-    from control.vision.twin_source import _world_to_cam
+    from metatwin.control.vision.twin_source import _world_to_cam
 
     r_wc, t_wc = _world_to_cam(camera, "left")
     obj = BoardSpec().object_points()

@@ -16,17 +16,17 @@ import mujoco
 import numpy as np
 import pytest
 
-from control.cli import main
-from control.cli_vision import DISTORTIONS
-from control.vision.board import BoardSpec
-from control.vision.calibration import DISTORTION_MODELS, load_calibration, save_calibration
-from control.vision.collect import collect_pairs
-from control.vision.twin_source import ideal_calibration, render_board_pairs
-from rig.cameras import StereoShot
-from twin.cameras import default_camera
-from twin.models.scene import marker_rig_spec, set_node_positions
-from twin.render import StereoRenderer, save_frames
-from twin.samples import get_sample
+from metatwin.control.cli import main
+from metatwin.control.cli.vision import DISTORTIONS
+from metatwin.control.vision.board import BoardSpec
+from metatwin.control.vision.calibration import DISTORTION_MODELS, load_calibration, save_calibration
+from metatwin.control.vision.collect import collect_pairs
+from metatwin.control.vision.twin_source import ideal_calibration, render_board_pairs
+from metatwin.core.samples import get_sample
+from metatwin.rig.cameras import StereoShot
+from metatwin.twin.cameras import default_camera
+from metatwin.twin.models.scene import marker_rig_spec, set_node_positions
+from metatwin.twin.render import StereoRenderer, save_frames
 
 SAMPLE = get_sample("4x4")
 SMALL = ["--set", "camera.width_px=640", "--set", "camera.height_px=480"]
@@ -140,7 +140,7 @@ def test_rig_calibration_prompts_per_pose_and_retries_a_missed_board() -> None:
 def test_calibrate_backend_rig_reads_the_cameras_and_stdin(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import rig.cameras
+    import metatwin.rig.cameras
 
     camera = replace(default_camera(SAMPLE), width_px=640, height_px=480)
     cams = _BoardCameras(render_board_pairs(SAMPLE, camera, 7, seed=4))
@@ -158,7 +158,7 @@ def test_calibrate_backend_rig_reads_the_cameras_and_stdin(
             cams.captures = 0
             return super().readline(size)
 
-    monkeypatch.setattr(rig.cameras, "open_stereo", fake_open)
+    monkeypatch.setattr(metatwin.rig.cameras, "open_stereo", fake_open)
     monkeypatch.setattr("sys.stdin", Stdin("\n" * 6))  # input ends after 6 poses
     code, out, err = _run(capsys, "calibrate", "--backend", "rig", "--left", "2", "--right", "/dev/video3",
                           "--poses", "7", "--frames-per-pose", "1", "--distortion", "none",
@@ -258,7 +258,7 @@ def test_measure_one_line_errors(frames: dict[str, Path], tmp_path: Path, capsys
 
 def test_bench_cycle_smoke() -> None:
     """The benchmark's cycle runs and measures (timings are the benchmark's business, not a test's)."""
-    from control.vision.bench import RESOLUTIONS, cycle_times
+    from metatwin.control.vision.bench import RESOLUTIONS, cycle_times
 
     assert RESOLUTIONS == ((640, 480), (1280, 720), (1920, 1080))
     t = cycle_times(640, 480, repeats=1)

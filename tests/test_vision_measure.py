@@ -1,6 +1,6 @@
 """The stereo measurement on rendered scenes, against MuJoCo's ground truth.
 
-A marker rig (one mocap body per node, see ``twin.models.scene.marker_rig_spec``) places the node
+A marker rig (one mocap body per node, see ``metatwin.twin.models.scene.marker_rig_spec``) places the node
 markers exactly, so heights of up to ±5 mm need no physics; the truth is MuJoCo's body position.
 The calibration here is the cameras' exact one (``ideal_calibration``), so these tests measure the
 detection and triangulation; ``test_vision_calibration`` measures with calibrated cameras.
@@ -16,15 +16,15 @@ import mujoco
 import numpy as np
 import pytest
 
-from control.errors import MetatwinError
-from control.vision.collect import average_images
-from control.vision.measure import Measurement, make_reference, measure
-from control.vision.surface import interpolate_surface, surface_knots
-from control.vision.twin_source import ideal_calibration
-from twin.cameras import default_camera
-from twin.models.scene import marker_rig_spec, node_positions, set_node_positions, set_occluder_pos
-from twin.render import StereoRenderer
-from twin.samples import get_sample
+from metatwin.control.vision.collect import average_images
+from metatwin.control.vision.measure import Measurement, make_reference, measure
+from metatwin.control.vision.surface import interpolate_surface, surface_knots
+from metatwin.control.vision.twin_source import ideal_calibration
+from metatwin.core.errors import MetatwinError
+from metatwin.core.samples import get_sample
+from metatwin.twin.cameras import default_camera
+from metatwin.twin.models.scene import marker_rig_spec, node_positions, set_node_positions, set_occluder_pos
+from metatwin.twin.render import StereoRenderer
 
 SAMPLE = get_sample("4x4")
 
@@ -200,7 +200,7 @@ def test_image_size_must_match_the_calibration(clean: Rig) -> None:
 
 def test_device_twin_frames_amid_the_rods() -> None:
     """The real twin scene (rendered rods around every marker) at 640x480, clean."""
-    from control.vision.twin_source import open_twin_backend
+    from metatwin.control.vision.twin_source import open_twin_backend
 
     camera = replace(default_camera(SAMPLE), width_px=640, height_px=480, noise="off")
     cal = ideal_calibration(camera)
@@ -220,14 +220,14 @@ def test_a_second_consistent_pairing_is_ruled_out_by_tracking_on_the_2x2_twin(tm
     pair into a second consistent height 3.5 mm away, so the full-range search flags a node
     'found twice' (on this serpentine every node of the flat frame; on the former one n1_1 or n1_0
     in most frames of the scenario runs, where the experiment loop stalled at 6.2%). The loop's measure
-    (``control.measurement.vision_measure``) searches each node within track_mm of its last valid
+    (``metatwin.control.measurement.vision_measure``) searches each node within track_mm of its last valid
     position and counts only pairings inside that range: every node is measured."""
     from pathlib import Path
 
-    from control import plants
-    from control.measurement import vision_measure
-    from control.scenario import load_scenario
-    from control.vision.calibration import load_calibration
+    from metatwin.control import plants
+    from metatwin.control.measurement import vision_measure
+    from metatwin.control.scenario import load_scenario
+    from metatwin.control.vision.calibration import load_calibration
 
     scn = load_scenario(Path("scenarios/2x2_nonlinear.toml"),
                         {"measurement.source": "vision", "sim.model": "superelement"})

@@ -19,19 +19,19 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from control.backend import Frame, Limits, check_limits
-from control.errors import ConfigError
-from twin.actuation.field import FieldSpec
-from twin.actuation.network import build_network
-from twin.cameras import CameraSpec, default_camera
-from twin.models.device import build_device
-from twin.models.scene import add_scene
-from twin.perturb import Perturbation
-from twin.pose import RodPoser
-from twin.samples import Sample
-from twin.statics.chord import ChordLaw
-from twin.statics.pieces import PIECE_MM
-from twin.statics.solver import TangentCache, build_reduced, solve_static
+from metatwin.core.backend import Frame, Limits, check_limits
+from metatwin.core.errors import ConfigError
+from metatwin.core.network import build_network
+from metatwin.core.samples import Sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.cameras import CameraSpec, default_camera
+from metatwin.twin.models.device import build_device
+from metatwin.twin.models.scene import add_scene
+from metatwin.twin.perturb import Perturbation
+from metatwin.twin.pose import RodPoser
+from metatwin.twin.statics.chord import ChordLaw
+from metatwin.twin.statics.pieces import PIECE_MM
+from metatwin.twin.statics.solver import TangentCache, build_reduced, solve_static
 
 
 @dataclass(frozen=True)
@@ -39,10 +39,10 @@ class SimSpec:
     """Simulation settings. ``ds_mm``: fine centre-line edge of the condensed rods; ``render_ds_mm``:
     edge of the MuJoCo rods that are rendered; ``tol_mm``: steady-state criterion (largest Newton
     update of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off;
-    ``chord_eps`` / ``chord_post_ratio``: the chord-stretch law (:mod:`twin.statics.chord`; the
+    ``chord_eps`` / ``chord_post_ratio``: the chord-stretch law (:mod:`metatwin.twin.statics.chord`; the
     default ``inf`` is the exact chord stretch; ``0.0027`` / ``0.001`` is the softening law fitted to
     the fine reference, see the README); ``model``: ``corot`` (the default: corotational pieces of
-    ``piece_mm`` arc length, geometrically exact, :mod:`twin.statics.corot_solver`) or
+    ``piece_mm`` arc length, geometrically exact, :mod:`metatwin.twin.statics.corot_solver`) or
     ``superelement`` (two small-rotation superelements per segment: ~4x faster, too stiff at large
     deflection; the only one with a time response). ``load_path``: where each settle starts:
     ``warm`` (the default) from the last state, so the loads change from the last command to the
@@ -79,7 +79,7 @@ class SettleStats:
 
 @dataclass
 class TwinBackend:
-    """The simulated device behind the :class:`control.backend.Backend` contract."""
+    """The simulated device behind the :class:`metatwin.core.backend.Backend` contract."""
 
     sample: Sample
     field_spec: FieldSpec = field(default_factory=FieldSpec)
@@ -95,7 +95,7 @@ class TwinBackend:
         common: dict[str, Any] = {"cut": p.cut, "point_masses": p.point_masses, "node_joint": self.sim.node_joint,
                   "ds_mm": self.sim.ds_mm, "gravity": self.sim.gravity}
         if self.sim.model == "corot":
-            from twin.statics import corot_solver  # (JAX and its compiled kernels: only for this model)
+            from metatwin.twin.statics import corot_solver  # (JAX and its compiled kernels: only for this model)
 
             self.reduced: Any = corot_solver.build_corot(self.sample, self.field_spec, piece_mm=self.sim.piece_mm,
                                                          **common)
@@ -144,7 +144,7 @@ class TwinBackend:
         return self.last
 
     def capture(self) -> Frame:
-        from twin.render import StereoRenderer
+        from metatwin.twin.render import StereoRenderer
 
         model, data = self._posed()
         if self._renderer is None:

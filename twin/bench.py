@@ -9,12 +9,12 @@ from typing import Any
 
 import numpy as np
 
-from control.figures import emit_figures
-from twin.actuation.field import FieldSpec
-from twin.actuation.network import build_network
-from twin.samples import get_sample
-from twin.statics.solver import TangentCache, build_reduced
-from twin.statics.solver import solve_static as superelement_solve
+from metatwin.core.figures import emit_figures
+from metatwin.core.network import build_network
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.statics.solver import TangentCache, build_reduced
+from metatwin.twin.statics.solver import solve_static as superelement_solve
 
 
 def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = False) -> tuple[
@@ -26,7 +26,7 @@ def _times(name: str, repeats: int, rng: np.random.Generator, corot: bool = Fals
     if not corot:
         red, solve_static = build_reduced(sample, FieldSpec()), superelement_solve
     else:  # its compiled kernels are built (or loaded) before timing
-        from twin.statics import corot_solver
+        from metatwin.twin.statics import corot_solver
 
         red, solve_static = corot_solver.build_corot(sample, FieldSpec()), corot_solver.solve_static
         asm = corot_solver.Assembler(red, corot_solver.element_loads(red, np.zeros(len(sample.beams))))
@@ -56,8 +56,8 @@ def _rest_times(name: str, repeats: int, seed: int = 1) -> float:
     """Median time (s) of the corotational settle that ``sim.load_path = "rest"`` makes for every
     command: from the 0 V state to a random drive at the limits (its own random drives, so that
     the other figures' drives stay the ones they were)."""
-    from twin.fidelity import random_drive
-    from twin.statics import corot_solver
+    from metatwin.core.network import random_drive
+    from metatwin.twin.statics import corot_solver
 
     sample = get_sample(name)
     red = corot_solver.build_corot(sample, FieldSpec())
@@ -76,8 +76,8 @@ def _rest_times(name: str, repeats: int, seed: int = 1) -> float:
 def _mixed_kernel_ms(name: str, repeats: int = 30) -> float:
     """Median time (ms) of one evaluation of every piece's mixed terms (``corot.mixed_terms``:
     the compiled kernel, or JAX) at a settled random drive of ``name``."""
-    from twin.fidelity import random_drive
-    from twin.statics import corot, corot_solver
+    from metatwin.core.network import random_drive
+    from metatwin.twin.statics import corot, corot_solver
 
     sample = get_sample(name)
     red = corot_solver.build_corot(sample, FieldSpec())
@@ -97,8 +97,8 @@ def _mixed_kernel_ms(name: str, repeats: int = 30) -> float:
 def main(json_out: bool = False, repeats: int = 15) -> int:
     """Medians of the default (corotational) model's settle times under the issue's names, and
     the superelement model's under ``..._superelement`` (4x4: ``repeats`` drives, 8x8: a third)."""
-    from twin.statics import ckernel
-    from twin.statics.corot import kernel_kind
+    from metatwin.twin.statics import ckernel
+    from metatwin.twin.statics.corot import kernel_kind
 
     rng = np.random.default_rng(0)
     f4, w4, its = _times("4x4", repeats, rng, corot=True)

@@ -4,7 +4,7 @@ The pair looks down at the sample from symmetric angles (paper, Methods "3D imag
 ``left`` sits at ``-x`` and camera ``right`` at ``+x`` of the sample centre (both rotated by
 ``azimuth_deg`` about the sample normal), each tilted by ``angle_deg`` from the normal and placed at
 ``distance_mm`` from the sample centre, aimed at it. Image right is sample ``+x`` and image up is
-sample ``+y`` (the convention the node ordering of :mod:`control.vision` relies on).
+sample ``+y`` (the convention the node ordering of :mod:`metatwin.control.vision` relies on).
 
 The sensor model turns an ideal render into an honest webcam frame, all seeded: optional radial
 lens distortion (``k1``, ``k2`` on normalised coordinates), optical blur (Gaussian, px), exposure
@@ -23,10 +23,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 if TYPE_CHECKING:
-    from twin.samples import Sample
+    from metatwin.core.samples import Sample
 
 NOISE_MODELS = ("default", "off")
 CAMERA_NAMES = ("left", "right")
@@ -129,7 +129,7 @@ def camera_for(sample: Sample, overrides: dict[str, str]) -> CameraSpec:
     Keys without the ``camera.`` prefix are ignored (they belong to other parts of the config);
     an unknown ``camera.<field>`` raises :class:`ConfigError` listing the valid fields.
     """
-    from twin.overrides import apply_overrides
+    from metatwin.core.overrides import apply_overrides
 
     mine = {k.removeprefix("camera."): v for k, v in overrides.items() if k.startswith("camera.")}
     return apply_overrides(default_camera(sample), mine, source="--set camera")

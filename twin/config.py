@@ -1,20 +1,20 @@
 """One place that turns ``--sample`` and ``--set key=value`` into the twin's frozen values.
 
-Keys are routed by prefix: ``field.*`` -> :class:`~twin.actuation.field.FieldSpec`, ``camera.*``
--> :class:`~twin.cameras.CameraSpec`, ``sim.*`` -> :class:`~twin.backend.SimSpec`,
-``perturbation.*`` -> :class:`~twin.perturb.Perturbation`, everything else (``sample.*``,
-``serpentine.*``, ``pi.*``, ``au.*``) -> the :class:`~twin.samples.Sample`.
+Keys are routed by prefix: ``field.*`` -> :class:`~metatwin.twin.actuation.field.FieldSpec`, ``camera.*``
+-> :class:`~metatwin.twin.cameras.CameraSpec`, ``sim.*`` -> :class:`~metatwin.twin.backend.SimSpec`,
+``perturbation.*`` -> :class:`~metatwin.twin.perturb.Perturbation`, everything else (``sample.*``,
+``serpentine.*``, ``pi.*``, ``au.*``) -> the :class:`~metatwin.core.samples.Sample`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from twin.actuation.field import FieldSpec
-from twin.cameras import CameraSpec, camera_for
-from twin.overrides import apply_overrides
-from twin.perturb import Perturbation
-from twin.samples import Sample, get_sample
+from metatwin.core.overrides import apply_overrides
+from metatwin.core.samples import Sample, get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.cameras import CameraSpec, camera_for
+from metatwin.twin.perturb import Perturbation
 
 _ROUTED = ("field.", "camera.", "sim.", "perturbation.")
 
@@ -24,7 +24,7 @@ class TwinConfig:
     sample: Sample
     field: FieldSpec
     camera: CameraSpec
-    sim: object  # twin.backend.SimSpec (imported lazily: it pulls in mujoco)
+    sim: object  # metatwin.twin.backend.SimSpec (imported lazily: it pulls in mujoco)
     perturbation: Perturbation
 
 
@@ -34,7 +34,7 @@ def _strip(overrides: dict[str, str], prefix: str) -> dict[str, str]:
 
 def twin_config(sample_name: str, overrides: dict[str, str]) -> TwinConfig:
     """Resolve a preset and its overrides; unknown keys raise ConfigError listing valid ones."""
-    from twin.backend import SimSpec
+    from metatwin.twin.backend import SimSpec
 
     sample = get_sample(sample_name)
     rest = {k: v for k, v in overrides.items() if not k.startswith(_ROUTED)}

@@ -1,11 +1,11 @@
 """Time response of the twin to a voltage step: the fast models' equations of motion.
 
-For the corotational model (the twin's default) see ``twin.dynamics_corot``, which this module's
+For the corotational model (the twin's default) see ``metatwin.twin.dynamics_corot``, which this module's
 :func:`step_response` calls; what follows is the superelement model's.
 
 ``M q'' + D q' + grad E(q) = 0`` on the condensed model: ``M`` the condensed (Guyan) mass of the
 rods (mg), ``E`` the same total potential energy whose minimum is the static equilibrium (so the
-response ends exactly on :func:`twin.statics.solver.solve_static`'s answer), ``D`` Rayleigh
+response ends exactly on :func:`metatwin.twin.statics.solver.solve_static`'s answer), ``D`` Rayleigh
 damping ``alpha M + beta K0`` (``K0`` the tangent at the starting state) with the damping ratio
 ``zeta`` at the first mode and at ``hi_ratio`` times its frequency (lighter in between, heavier
 above, so the stiff higher modes die out).
@@ -30,12 +30,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from control.errors import ConfigError, DeviceError
-from twin.statics import solver
-from twin.statics.solver import Reduced
+from metatwin.core.errors import ConfigError, DeviceError
+from metatwin.twin.statics import solver
+from metatwin.twin.statics.solver import Reduced
 
 if TYPE_CHECKING:
-    from twin.statics.corot_solver import CorotModel
+    from metatwin.twin.statics.corot_solver import CorotModel
 
 F64 = NDArray[np.float64]
 
@@ -97,7 +97,7 @@ def step_response(
     if not (duration_ms > 0 and dt_ms > 0 and dt_ms <= duration_ms):
         raise ConfigError(f"response: need 0 < dt_ms <= duration_ms, got dt {dt_ms}, duration {duration_ms}")
     if not isinstance(red, Reduced):  # the twin's default, geometrically exact model
-        from twin.dynamics_corot import corot_step_response
+        from metatwin.twin.dynamics_corot import corot_step_response
 
         return corot_step_response(red, current_from_ma, current_to_ma, duration_ms, dt_ms, damping, tol_mm)
     solve_static, Assembler, element_loads = solver.solve_static, solver.Assembler, solver.element_loads

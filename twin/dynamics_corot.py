@@ -1,7 +1,7 @@
 """Time response of the corotational model (``sim.model = corot``, the twin's default) to a step.
 
 ``M q'' + F_d(q, q') + grad E(q) = 0``, with ``E`` the same geometrically exact total energy
-whose stable stationary points the statics solve finds (``twin.statics.corot_solver``), so a
+whose stable stationary points the statics solve finds (``metatwin.twin.statics.corot_solver``), so a
 damped response comes to rest on an equilibrium of the statics.
 
 - ``M``: every piece's mass lumped onto the translations of its two ends
@@ -13,7 +13,7 @@ damped response comes to rest on an equilibrium of the statics.
   The flat meshes' first modes with it equal those of the fine linear frame mesh with its own
   vertex masses within 0.1% (tests/test_twin_dynamics.py).
 - ``F_d``: Rayleigh damping that turns with the pieces (:class:`_Stepper`), set by
-  ``twin.dynamics.Damping`` as for the superelements.
+  ``metatwin.twin.dynamics.Damping`` as for the superelements.
 - Integration: Newmark's rule with a little numerical dissipation (``NEWMARK_GAMMA``); each step
   is solved by Newton's method with the statics' mixed-integration-point tangent (the piece
   stresses extrapolated linearly over the Newton update), and a step that Newton does not
@@ -33,10 +33,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from control.errors import DeviceError
-from twin.dynamics import Damping, Response, rayleigh, rise_time_ms, settle_time_ms
-from twin.statics import corot_solver
-from twin.statics.corot_solver import Assembler, CorotModel, element_loads
+from metatwin.core.errors import DeviceError
+from metatwin.twin.dynamics import Damping, Response, rayleigh, rise_time_ms, settle_time_ms
+from metatwin.twin.statics import corot_solver
+from metatwin.twin.statics.corot_solver import Assembler, CorotModel, element_loads
 
 F64 = NDArray[np.float64]
 

@@ -2,7 +2,7 @@
 
 A perturbation is a small composable value: an added mass hung on a beam, and cut beams
 (mechanically split at their middle and electrically open). A displaced/rotated sample in the
-magnet is a field setting (:class:`twin.actuation.field.FieldSpec` ``dx_mm, dy_mm, dtheta_deg``).
+magnet is a field setting (:class:`metatwin.twin.actuation.field.FieldSpec` ``dx_mm, dy_mm, dtheta_deg``).
 
 The paper quotes ~0.5 g for the external load, but 0.5 g weighs 4.9 mN while the Lorentz force on
 one 4x4 beam at the 27.5 mA limit is ~0.016 mN (27.5 mA x 3.6 mm x 0.158 T): a freely hanging
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 DEFAULT_MASS_MG = 1.0
 

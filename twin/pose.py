@@ -8,11 +8,11 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from twin.models.device import DeviceLayout
-from twin.statics.solver import Reduced
+from metatwin.twin.models.device import DeviceLayout
+from metatwin.twin.statics.solver import Reduced
 
 if TYPE_CHECKING:
-    from twin.statics.corot_solver import CorotModel
+    from metatwin.twin.statics.corot_solver import CorotModel
 
 
 def half_displacements(red: Reduced, q: NDArray[np.float64], beam_current_ma: NDArray[np.float64]) -> list[
@@ -32,7 +32,7 @@ def piece_displacements(red: CorotModel, q: NDArray[np.float64], beam_current_ma
     """Per corotational piece, (n+1, 3) translations of its fine vertices: the corotated linear
     recovery ``x_j = x_a + R_e (P_j + T_j d + u_j)``, ``u_j`` the interior deflection under the
     piece's own loads with its ends held (all pieces' vertices at once)."""
-    from twin.statics.corot import frames  # JAX, only for this model
+    from metatwin.twin.statics.corot import frames  # JAX, only for this model
 
     v = red.pieces.vertices
     qe = np.where(red.dof >= 0, q[np.maximum(red.dof, 0)], 0.0)

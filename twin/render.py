@@ -1,8 +1,8 @@
 """Offscreen (EGL) stereo rendering of the twin and the cameras' sensor model.
 
 :class:`StereoRenderer` renders cameras ``left`` and ``right`` of a compiled scene (see
-:mod:`twin.models.scene`) and passes each image through :func:`apply_sensor`, the seeded noise
-model of :class:`~twin.cameras.CameraSpec`. :func:`ideal_intrinsics` and :func:`ideal_extrinsics`
+:mod:`metatwin.twin.models.scene`) and passes each image through :func:`apply_sensor`, the seeded noise
+model of :class:`~metatwin.twin.cameras.CameraSpec`. :func:`ideal_intrinsics` and :func:`ideal_extrinsics`
 convert MuJoCo's pinhole cameras to OpenCV conventions (DESIGN §3), the ground truth a
 calibration must recover. :func:`save_frames` writes a rendered pair and its truth to a folder.
 """
@@ -20,8 +20,8 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError, DeviceError
-from twin.cameras import CAMERA_NAMES, CameraSpec
+from metatwin.core.errors import ConfigError, DeviceError
+from metatwin.twin.cameras import CAMERA_NAMES, CameraSpec
 
 Image = NDArray[np.uint8]
 
@@ -46,7 +46,7 @@ class StereoRenderer:
         for name in CAMERA_NAMES:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
             if cid < 0:
-                raise ConfigError(f"render: the model has no camera named '{name}' (see twin.models.scene)")
+                raise ConfigError(f"render: the model has no camera named '{name}' (see metatwin.twin.models.scene)")
             self._ids.append(int(cid))
         self.model = model
         self.camera = camera

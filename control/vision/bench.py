@@ -17,10 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from control.figures import emit_figures
-from control.vision.measure import make_reference, measure
-from twin.cameras import default_camera
-from twin.samples import get_sample
+from metatwin.control.vision.measure import make_reference, measure
+from metatwin.core.figures import emit_figures
+from metatwin.core.samples import get_sample
+from metatwin.twin.cameras import default_camera
 
 RESOLUTIONS = ((640, 480), (1280, 720), (1920, 1080))
 
@@ -28,7 +28,7 @@ RESOLUTIONS = ((640, 480), (1280, 720), (1920, 1080))
 def cycle_times(width: int, height: int, repeats: int, sample_name: str = "4x4", seed: int = 0) -> dict[str, float]:
     """Medians (s) of capture, detection and the whole cycle over ``repeats`` random drive states,
     and the RMS height error (mm) of those measurements against the ground truth."""
-    from control.vision.twin_source import ideal_calibration, open_twin_backend
+    from metatwin.control.vision.twin_source import ideal_calibration, open_twin_backend
 
     sample = get_sample(sample_name)
     camera = replace(default_camera(sample), width_px=width, height_px=height)

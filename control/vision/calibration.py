@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError, MetatwinError
-from control.vision.board import BoardSpec, detect_corners
+from metatwin.control.vision.board import BoardSpec, detect_corners
+from metatwin.core.errors import ConfigError, MetatwinError
 
 Image = NDArray[np.uint8]
 DISTORTION_MODELS = ("none", "k1", "k1k2", "full")

@@ -1,7 +1,7 @@
 """Collecting calibration pairs from a live stereo source, one prompted board pose at a time.
 
 Pure apart from the handles passed in: the source (anything whose ``capture()`` returns an object
-with ``left``/``right`` RGB uint8 images, e.g. :class:`rig.cameras.StereoCamera`), the prompt
+with ``left``/``right`` RGB uint8 images, e.g. :class:`metatwin.rig.cameras.StereoCamera`), the prompt
 (``input``-like: shows a line, returns what the user typed, raises EOFError when input ends) and
 the output stream for progress lines.
 """
@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from control.vision.board import BoardSpec, detect_corners
+from metatwin.control.vision.board import BoardSpec, detect_corners
+from metatwin.core.errors import ConfigError
 
 Image = NDArray[np.uint8]
 

@@ -1,6 +1,6 @@
 """Image files of the stereo pipeline: stereo pairs on disk, the reference folder, the truth file.
 
-The one module of :mod:`control.vision` that reads image files. Images are returned as (H, W, 3)
+The one module of :mod:`metatwin.control.vision` that reads image files. Images are returned as (H, W, 3)
 uint8 RGB (OpenCV's BGR converted here). A frame folder, as written by
 ``metatwin settle --save-frames DIR``, holds ``left.png``, ``right.png`` and, for rendered frames,
 ``truth.json`` (sample name, node names, ``node_dz_mm``). A folder of calibration pairs holds
@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 Image = NDArray[np.uint8]
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import MetatwinError
+from metatwin.core.errors import MetatwinError
 
 Gray = NDArray[np.float32]
 

@@ -22,11 +22,19 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import MetatwinError
-from control.vision.calibration import StereoCalibration
-from control.vision.markers import Candidate, Gray, cut_template, find_blobs, order_grid, search_segment, to_gray
-from control.vision.stereo import fit_sample_frame, project, to_sample, triangulate
-from twin.samples import Sample
+from metatwin.control.vision.calibration import StereoCalibration
+from metatwin.control.vision.markers import (
+    Candidate,
+    Gray,
+    cut_template,
+    find_blobs,
+    order_grid,
+    search_segment,
+    to_gray,
+)
+from metatwin.control.vision.stereo import fit_sample_frame, project, to_sample, triangulate
+from metatwin.core.errors import MetatwinError
+from metatwin.core.samples import Sample
 
 Image = NDArray[np.uint8]
 F64 = NDArray[np.float64]

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from control.vision.calibration import StereoCalibration
+from metatwin.control.vision.calibration import StereoCalibration
 
 F64 = NDArray[np.float64]
 

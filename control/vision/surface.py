@@ -16,8 +16,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import PchipInterpolator
 
-from control.errors import ConfigError
-from twin.samples import Sample
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Sample
 
 F64 = NDArray[np.float64]
 

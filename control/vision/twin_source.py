@@ -1,6 +1,6 @@
 """Images from the twin for the stereo pipeline: rendered board poses and the ideal calibration.
 
-This is the only module of :mod:`control.vision` that imports the twin (and so MuJoCo); the rig
+This is the only module of :mod:`metatwin.control.vision` that imports the twin (and so MuJoCo); the rig
 path never loads it.
 """
 
@@ -12,10 +12,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.vision.board import BoardSpec
-from control.vision.calibration import StereoCalibration
-from twin.cameras import CAMERA_NAMES, CameraSpec
-from twin.samples import Sample
+from metatwin.control.vision.board import BoardSpec
+from metatwin.control.vision.calibration import StereoCalibration
+from metatwin.core.samples import Sample
+from metatwin.twin.cameras import CAMERA_NAMES, CameraSpec
 
 Image = NDArray[np.uint8]
 _BOARD_MSAA = 8  # calibration renders are offline: anti-alias them like real optics do
@@ -71,8 +71,8 @@ def render_board_pairs(
     the average of ``frames_per_pose`` noisy exposures (the board is still)."""
     import mujoco
 
-    from twin.models.scene import marker_rig_spec, set_board_pose, set_node_positions
-    from twin.render import StereoRenderer
+    from metatwin.twin.models.scene import marker_rig_spec, set_board_pose, set_node_positions
+    from metatwin.twin.render import StereoRenderer
 
     spec, nodes = marker_rig_spec(sample, camera, board=True)
     spec.visual.quality.offsamples = _BOARD_MSAA
@@ -102,14 +102,14 @@ def ideal_calibration(camera: CameraSpec) -> StereoCalibration:
 
 
 def _ideal_k(camera: CameraSpec) -> NDArray[np.float64]:
-    from twin.render import ideal_intrinsics
+    from metatwin.twin.render import ideal_intrinsics
 
     return ideal_intrinsics(camera)
 
 
 def _world_to_cam(camera: CameraSpec, name: str) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """OpenCV world -> camera (R (3, 3), t (3,)) from the camera spec: diag(1,-1,-1)·xmatᵀ."""
-    from twin.cameras import camera_pose
+    from metatwin.twin.cameras import camera_pose
 
     pos, xmat = camera_pose(camera, name)
     rot = np.diag([1.0, -1.0, -1.0]) @ xmat.T
@@ -137,8 +137,8 @@ def _mat_to_quat(rot: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def open_twin_backend(sample: Sample, camera: CameraSpec, seed: int = 0) -> Any:
-    """A :class:`twin.backend.TwinBackend` of ``sample`` seen by ``camera`` (default field, no
+    """A :class:`metatwin.twin.backend.TwinBackend` of ``sample`` seen by ``camera`` (default field, no
     perturbation), for the vision benchmark and tests."""
-    from twin.backend import open_twin
+    from metatwin.twin.backend import open_twin
 
     return open_twin(sample, camera=camera, seed=seed)

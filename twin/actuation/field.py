@@ -17,7 +17,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 
 @dataclass(frozen=True)

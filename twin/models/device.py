@@ -26,9 +26,9 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from twin.geometry import beam_length_mm, resample, serpentine_centerline, to_sample_frame
-from twin.samples import Sample
-from twin.statics.superelement import GRAVITY_MM_MS2, line_mass_mg_per_mm
+from metatwin.core.geometry import beam_length_mm, resample, serpentine_centerline, to_sample_frame
+from metatwin.core.samples import Sample
+from metatwin.twin.statics.superelement import GRAVITY_MM_MS2, line_mass_mg_per_mm
 
 
 @dataclass(frozen=True)

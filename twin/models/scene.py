@@ -22,10 +22,10 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from control.vision.board import BoardSpec
-from twin.cameras import CAMERA_NAMES, CameraSpec, camera_pose
-from twin.samples import Sample
+from metatwin.core.board import BoardSpec
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Sample
+from metatwin.twin.cameras import CAMERA_NAMES, CameraSpec, camera_pose
 
 BOARD_BODY = "board"
 OCCLUDER_BODY = "occluder"

@@ -1,5 +1,5 @@
 """The fast model: a condensed, geometrically nonlinear static solver of the serpentine network.
 
-See :mod:`twin.statics.superelement` (linear condensation of the fine rod) and
-:mod:`twin.statics.solver` (assembly and Newton iterations).
+See :mod:`metatwin.twin.statics.superelement` (linear condensation of the fine rod) and
+:mod:`metatwin.twin.statics.solver` (assembly and Newton iterations).
 """

@@ -4,7 +4,7 @@ Why this exists: a serpentine that deflects out of plane must lengthen its chord
 stretch the legs unfold in plane and the chord is as stiff as the linear condensation says; beyond
 a small stretch the legs twist and bend out of plane (a post-buckling mechanism, 455x softer since
 (w/t)^2 = 455 for the ribbon), which a small-rotation superelement cannot represent. The fine,
-geometrically exact MuJoCo rods (``twin.reference``) show it: one 1x8 beam at 27.5 mA rises ~4 mm,
+geometrically exact MuJoCo rods (``validation.reference``) show it: one 1x8 beam at 27.5 mA rises ~4 mm,
 a small-rotation model with the exact chord stretch only ~1 mm.
 
 The law replaces the exact chord stretch ``s`` (mm) in the element's strain vector by ``phi(s)``,
@@ -15,7 +15,7 @@ chosen so that the axial energy ``k_a phi(s)^2 / 2`` equals ``k_a psi(s)`` with
 i.e. the chord tension ``k_a (1 - r) s_c tanh(s / s_c) + k_a r s``: linear (the condensed chord
 stiffness) for ``|s| << s_c``, then a plateau with the residual stiffness ratio ``r``. ``eps_c``
 (a strain of the chord) and ``r`` are calibrated against the fine reference under the actual
-Lorentz loads: a grid search of (eps_c, r) against ``tests/data/fine_reference.json`` (one 1x8
+Lorentz loads: a grid search of (eps_c, r) against ``validation/data/fine_reference.json`` (one 1x8
 beam) gave eps_c = 0.0027, r = 0.001; the residuals, and why the law is off by default (non-unique
 equilibria at high current; it does not carry over to the 2x2 mesh), are in the README. The
 default ``eps_c = inf`` gives back the exact chord stretch.

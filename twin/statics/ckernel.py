@@ -1,6 +1,6 @@
 """Compile a JAX per-piece function into straight-line C, looped over the pieces with OpenMP.
 
-The corotational energy's derivatives (``twin.statics.corot``) are written once, in JAX, and JAX
+The corotational energy's derivatives (``metatwin.twin.statics.corot``) are written once, in JAX, and JAX
 differentiates them. Batched over ~1200 small pieces, XLA's CPU code runs them at well under a
 Gflop/s. This module traces the *unbatched* function to a jaxpr, evaluates the jaxpr on symbolic
 scalars (every array element one node of an expression graph, hash-consed so that equal

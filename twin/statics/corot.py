@@ -1,6 +1,6 @@
 """Geometrically exact energy of corotational serpentine pieces (JAX: exact gradients and Hessians).
 
-Each beam segment's fine serpentine is cut into short pieces (``twin.statics.pieces``). A piece's
+Each beam segment's fine serpentine is cut into short pieces (``metatwin.twin.statics.pieces``). A piece's
 linear condensed stiffness ``K`` (exact for small strain, from the Euler-Bernoulli frame chain) acts
 on its *local* deformation: the end rotations and the chord stretch measured in a frame ``R_e``
 that follows the piece (the mid rotation of its two end frames, turned so that it carries the
@@ -34,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 from numpy.typing import NDArray
 
-from twin.statics import ckernel
-from twin.statics.pieces import LEVI_CIVITA
+from metatwin.twin.statics import ckernel
+from metatwin.twin.statics.pieces import LEVI_CIVITA
 
 jax.config.update("jax_enable_x64", True)
 # compiled kernels are kept between runs (a first compile of a new model shape takes seconds)
@@ -44,7 +44,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 EPS = jnp.asarray(LEVI_CIVITA)
 
-#: the per-piece arrays the energy reads: ``twin.statics.pieces.Pieces.data`` makes them
+#: the per-piece arrays the energy reads: ``metatwin.twin.statics.pieces.Pieces.data`` makes them
 #: (k, chord, w0, q2, h1, h1p fixed; f_tot, f_p, f_t, b scaled by the beam current, plus gravity)
 
 
@@ -236,7 +236,7 @@ _frames_all = jax.jit(local_frames)
 
 # ---------------------------------------------------------------------------------------------
 # the batched functions: compiled C kernels of the per-piece functions above where a C compiler
-# is found (``twin.statics.ckernel``: generated from this JAX code, several times faster than XLA here),
+# is found (``metatwin.twin.statics.ckernel``: generated from this JAX code, several times faster than XLA here),
 # else JAX itself (``METATWIN_KERNEL=jax`` forces JAX)
 
 F64 = NDArray[np.float64]

@@ -1,7 +1,7 @@
 """The corotational piece model (``sim.model = corot``): assembly and nonlinear static solve.
 
-Kinematics: every beam segment is a chain of short condensed pieces (``twin.statics.pieces``)
-whose energy is geometrically exact in rotation (``twin.statics.corot``): a piece may rotate and
+Kinematics: every beam segment is a chain of short condensed pieces (``metatwin.twin.statics.pieces``)
+whose energy is geometrically exact in rotation (``metatwin.twin.statics.corot``): a piece may rotate and
 tilt without limit, only the strain inside it is linear. That lets the serpentine's legs twist out
 of plane under load, the mechanism that makes a real serpentine much softer at large deflection
 than any small-rotation model. Loads are potentials (gravity; Lorentz forces that follow the wire),
@@ -27,14 +27,14 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from control.errors import ConfigError, DeviceError
-from twin.actuation.field import FieldSpec
-from twin.samples import Sample
-from twin.statics import corot
-from twin.statics.ldl import LDL, Factors, Pattern
-from twin.statics.pieces import PIECE_MM, Pieces, build_pieces
-from twin.statics.solver import Assembler as SuperelementAssembler
-from twin.statics.solver import (
+from metatwin.core.errors import ConfigError, DeviceError
+from metatwin.core.samples import Sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.statics import corot
+from metatwin.twin.statics.ldl import LDL, Factors, Pattern
+from metatwin.twin.statics.pieces import PIECE_MM, Pieces, build_pieces
+from metatwin.twin.statics.solver import Assembler as SuperelementAssembler
+from metatwin.twin.statics.solver import (
     DofNumbering,
     StaticResult,
     TangentCache,
@@ -516,7 +516,7 @@ def solve_static(
     stable (or neutral) one: where the path goes through a bifurcation onto an unstable branch
     the solve leaves it downhill (the inertia of every solved point's LDL'). Each step is
     corrected by Newton's method with the mixed tangent (piece stresses extrapolated linearly,
-    ``twin.statics.corot._piece_terms``), which converges in a few iterations where the
+    ``metatwin.twin.statics.corot._piece_terms``), which converges in a few iterations where the
     displacement tangent needs dozens with a line search.
 
     Stops when the largest Newton update of any node translation is below ``tol_mm`` (default

@@ -1,8 +1,8 @@
 """The small-load limit of a whole mesh by direct linear frame elements: an independent reference.
 
-Every row and column is the fine reference's rod (``twin.models.device.rod_pieces``: the same
+Every row and column is the fine reference's rod (``metatwin.twin.models.device.rod_pieces``: the same
 serpentine centre line, one straight Euler-Bernoulli frame element per rod edge, box section of
-the polyimide ribbon; ``twin.statics.frame``), assembled as it stands, with no condensation and
+the polyimide ribbon; ``metatwin.twin.statics.frame``), assembled as it stands, with no condensation and
 none of the fast models' dof numbering: ports clamped (all six dofs of a rod's end vertex),
 crossings tied in translation (``pin``, as the MuJoCo reference's ``connect``) or in translation
 and rotation (``rigid``). The loads are the Lorentz forces ``I dl x B`` on the flat rods (and
@@ -23,13 +23,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from twin.actuation.field import FieldSpec, field_at
-from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
-from twin.models.device import nodes_on_rods, rod_pieces
-from twin.samples import Sample
-from twin.statics.frame import chain_stiffness
-from twin.statics.superelement import GRAVITY_MM_MS2, line_mass_mg_per_mm, section_of
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Sample
+from metatwin.twin.actuation.field import FieldSpec, field_at
+from metatwin.twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
+from metatwin.twin.models.device import nodes_on_rods, rod_pieces
+from metatwin.twin.statics.frame import chain_stiffness
+from metatwin.twin.statics.superelement import GRAVITY_MM_MS2, line_mass_mg_per_mm, section_of
 
 
 def linear_node_dz_mm(sample: Sample, beam_current_ma: NDArray[np.float64], field_spec: FieldSpec | None = None,

@@ -3,10 +3,10 @@
 Each segment's centre line (edge ``ds_mm``) is split into an even number of pieces of about
 ``piece_mm`` arc length (the middle junction is where a cut beam opens). Each piece is a chain of
 Euler-Bernoulli frame elements condensed exactly onto its two end points
-(``twin.statics.superelement.condensed_chain``); what the corotational energy (``twin.statics.corot``)
+(``metatwin.twin.statics.superelement.condensed_chain``); what the corotational energy (``metatwin.twin.statics.corot``)
 needs of its fine vertices is precomputed here as small tensors: the load moments of the dead
 loads and the vector-area terms of the follower Lorentz load, and each piece's mass lumped onto
-its two ends (for the time response, ``twin.dynamics_corot``).
+its two ends (for the time response, ``metatwin.twin.dynamics_corot``).
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from twin.actuation.field import FieldSpec, field_at
-from twin.actuation.lorentz import MA_MM_T_TO_MN, edge_forces_mn, vertex_forces_mn
-from twin.samples import Sample
-from twin.statics.superelement import (
+from metatwin.core.samples import Sample
+from metatwin.twin.actuation.field import FieldSpec, field_at
+from metatwin.twin.actuation.lorentz import MA_MM_T_TO_MN, edge_forces_mn, vertex_forces_mn
+from metatwin.twin.statics.superelement import (
     GRAVITY_MM_MS2,
     Condensed,
     condensed_chain,
@@ -60,7 +60,7 @@ class Piece:
 
 @dataclass(frozen=True)
 class Vertices:
-    """All pieces' fine vertices stacked (V rows), for the vectorised recovery (``twin.pose``)."""
+    """All pieces' fine vertices stacked (V rows), for the vectorised recovery (``metatwin.twin.pose``)."""
 
     piece: NDArray[np.int64]  # (V,) piece of each vertex
     starts: NDArray[np.int64]  # (H,) first row of each piece

@@ -25,11 +25,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from control.errors import ConfigError, DeviceError
-from twin.actuation.field import FieldSpec
-from twin.samples import Sample
-from twin.statics.chord import ChordLaw, phi
-from twin.statics.superelement import Half, build_halves
+from metatwin.core.errors import ConfigError, DeviceError
+from metatwin.core.samples import Sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.statics.chord import ChordLaw, phi
+from metatwin.twin.statics.superelement import Half, build_halves
 
 
 @dataclass(frozen=True)
@@ -238,7 +238,7 @@ class TangentCache:
     needs there (``extra``)."""
 
     def __init__(self) -> None:
-        self.lu: Any = None  # a SuperLU (superelements) or a twin.statics.ldl.LDL (corot)
+        self.lu: Any = None  # a SuperLU (superelements) or a metatwin.twin.statics.ldl.LDL (corot)
         self.q: NDArray[np.float64] | None = None
         self.extra: dict[str, NDArray[np.float64]] = {}
 

@@ -15,11 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from twin.actuation.field import FieldSpec, field_at
-from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
-from twin.geometry import beam_length_mm, resample, serpentine_centerline, to_sample_frame
-from twin.samples import Sample
-from twin.statics.frame import Section, chain_stiffness
+from metatwin.core.geometry import beam_length_mm, resample, serpentine_centerline, to_sample_frame
+from metatwin.core.samples import Sample
+from metatwin.twin.actuation.field import FieldSpec, field_at
+from metatwin.twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
+from metatwin.twin.statics.frame import Section, chain_stiffness
 
 #: standard gravity in mm/ms^2 (a mass in mg then weighs mg * G in mN)
 GRAVITY_MM_MS2 = 9.81e-3

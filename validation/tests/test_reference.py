@@ -1,10 +1,10 @@
 """The twin's two models (the default corotational one, and the superelements) against the fine
 MuJoCo reference (``twin/reference.py``).
 
-The reference results are data (``tests/data/fine_reference*.json``), made by
-``python -m twin.reference --out tests/data/fine_reference.json`` (single beams) and
-``python -m twin.reference --what mesh --ds 0.1 --out tests/data/fine_reference_2x2.json`` and
-``python -m twin.reference --what paths --ds 0.1 --out tests/data/fine_paths_2x2.json`` (the
+The reference results are data (``validation/data/fine_reference*.json``), made by
+``python -m validation.reference --out validation/data/fine_reference.json`` (single beams) and
+``python -m validation.reference --what mesh --ds 0.1 --out validation/data/fine_reference_2x2.json`` and
+``python -m validation.reference --what paths --ds 0.1 --out validation/data/fine_paths_2x2.json`` (the
 load-path check; its taut-drive entries with ``--target 2,2,0,0,0,0,2,2 --via-index 5`` and ``2``
 ``--ramp-steps 1``, merged into the same file's ``paths`` list); the slow tests re-run parts of
 that script and check the data and the reference's own consistency.
@@ -29,13 +29,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin.actuation.field import FieldSpec
-from twin.fidelity import fast_beam, fast_mesh
-from twin.reference import FineModel, FineSettings, beam_currents_for
-from twin.samples import get_sample
-from twin.statics.solver import build_reduced, solve_static
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.statics.solver import build_reduced, solve_static
+from validation.fidelity import fast_beam, fast_mesh
+from validation.reference import FineModel, FineSettings, beam_currents_for
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).resolve().parent.parent / "data"
 
 
 def _beam_data() -> dict[float, dict[float, float]]:
@@ -107,7 +107,7 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_one_beam_f
     """The corotational model (sim.model=corot) against the fine MuJoCo rods at both of their
     resolutions: the fine model is not mesh-converged itself (ds 0.1 vs 0.05 mm differ by up to
     13%), so the criterion is 5% of the range the two resolutions span."""
-    from twin.statics.corot_solver import PIECE_MM
+    from metatwin.twin.statics.corot_solver import PIECE_MM
 
     ref = _beam_data()
     currents = sorted(ref[min(ref)])
@@ -124,7 +124,7 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_one_beam_f
 def _corot_mesh_errors() -> tuple[float, ...]:
     """Largest node difference of the corotational 2x2 from the fine one, per case, over the
     fine case's largest displacement."""
-    from twin.statics.corot_solver import PIECE_MM
+    from metatwin.twin.statics.corot_solver import PIECE_MM
 
     data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     fast = fast_mesh(data["sample"], [c["volts"] for c in data["cases"]], piece_mm=PIECE_MM)
@@ -144,7 +144,7 @@ def test_corotational_model_within_5_percent_of_the_fine_reference_on_the_2x2_me
                                        "2 V (README); so do the physics' rods: the quasi-static fine rods at ds "
                                        "0.025 mm end 1.2% apart there, the damped time-stepped ones 1.7% (below)")
 def test_corotational_2x2_has_one_equilibrium_whatever_the_load_path():
-    from twin.fidelity import path_spread
+    from validation.fidelity import path_spread
 
     data = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
     assert path_spread(data["sample"], data["cases"][1]["volts"])["spread_over_max_u"] < 0.01
@@ -192,8 +192,8 @@ def _ends(ref: dict, model: str) -> dict[str, np.ndarray]:
 
 
 def test_damped_fine_2x2_ends_in_one_state_along_a_slow_ramp_a_step_and_a_start_from_rest():
-    """The load-path check (``python -m twin.reference --what paths``, data in
-    ``tests/data/fine_paths_2x2.json``) at W0 = S0 = 3 V, where segments are slack: the damped
+    """The load-path check (``python -m validation.reference --what paths``, data in
+    ``validation/data/fine_paths_2x2.json``) at W0 = S0 = 3 V, where segments are slack: the damped
     fine MuJoCo rods end within 1% of the largest displacement after a slow ramp from a random
     drive, a step from it and a step from rest, and every settle met the reference's criterion."""
     ref = _paths_data()[0]
@@ -224,7 +224,7 @@ def test_stored_corotational_path_answers_are_the_code_s():
     """Every settle of every stored path check met the reference's criterion, and the
     corotational model's answers along the same paths are the ones in the data (the model has not
     changed since they were made)."""
-    from twin.fidelity import PathSpec, corot_paths
+    from validation.fidelity import PathSpec, corot_paths
 
     for ref in _paths_data():
         assert all(ref[k]["converged"] for k in ("via", "via_ramp", "via_step", "direct"))
@@ -277,7 +277,7 @@ def test_corotational_2x2_within_5_percent_of_the_fine_rods_at_the_random_via_dr
 
 
 def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
-    """``python -m twin.reference --what zero-step`` (data in ``tests/data/fine_paths_2x2.json``):
+    """``python -m validation.reference --what zero-step`` (data in ``validation/data/fine_paths_2x2.json``):
     the reference's own undamped step from the 0 V state to W0 = S0 = 3 V ends in a state that
     stays put when the rods are then damped and settled on (an equilibrium, not an unfinished
     settle), and that is more than 5% of the largest displacement from the state the damped
@@ -302,7 +302,7 @@ def test_fine_2x2_has_a_second_stable_state_where_segments_are_slack():
 
 
 def test_reference_cli_refuses_a_malformed_target_before_running_anything(capsys):
-    from twin.reference import main
+    from validation.reference import main
 
     with pytest.raises(SystemExit) as exc:
         main(["--what", "paths", "--target", "2,2,x", "--out", "/nonexistent/never.json"])

@@ -15,7 +15,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import LimitError
+from metatwin.core.errors import LimitError
 
 
 @dataclass(frozen=True)

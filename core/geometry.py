@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from twin.samples import Beam, SerpentineSpec
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Beam, SerpentineSpec
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ import importlib
 import json
 import sys
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -43,16 +43,21 @@ def register(sub: argparse._SubParsersAction) -> None:
             p.add_argument("--loops", action="store_true",
                            help="also run every scenario on the twin (ground truth; minutes)")
             p.add_argument("--scenarios", default="scenarios", help="folder of scenarios for --loops")
+        if part == "rig":
+            p.add_argument("--n", type=int, default=500, help="commands per measurement (default 500)")
+            p.add_argument("--twin-n", type=int, default=30, metavar="N",
+                           help="twin evaluations each way for the HIL-over-twin cost (0: skip; default 30)")
+            p.add_argument("--sample", default="4x4", help="sample preset (default 4x4)")
         p.set_defaults(func=_bench)
 
 
 def _run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from control.report import format_table
-    from control.run import run_scenario
-    from control.scenario import load_scenario
-    from twin.overrides import parse_assignments
+    from metatwin.control.report import format_table
+    from metatwin.control.run import run_scenario
+    from metatwin.control.scenario import load_scenario
+    from metatwin.core.overrides import parse_assignments
 
     scn = load_scenario(args.scenario, parse_assignments(args.set))
     out = run_scenario(scn, backend=args.backend, rig_address=args.rig,
@@ -79,8 +84,8 @@ def ask_operator(step: str) -> None:
                           "run it from a terminal") from None
 
 
-BENCH_MODULES = {"control": "control.bench", "twin": "twin.bench", "vision": "control.vision.bench",
-                 "rig": "rig.bench"}
+BENCH_MODULES = {"control": "metatwin.control.bench", "twin": "metatwin.twin.bench", "vision": "metatwin.control.vision.bench",
+                 "rig": "metatwin.control.bench_rig"}
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -91,6 +96,12 @@ def _bench(args: argparse.Namespace) -> int:
         raise ConfigError(f"bench {args.part}: {module_name} is not available yet ({exc})") from None
     if args.part == "control":
         return int(module.main(args.json, loops=args.loops, scenarios=args.scenarios))
+    if args.part == "rig":
+        if args.n < 20:
+            raise ConfigError(f"--n must be at least 20, got {args.n}")
+        if args.twin_n < 0:
+            raise ConfigError(f"--twin-n must be >= 0, got {args.twin_n}")
+        return int(module.main(args.json, n=args.n, twin_n=args.twin_n, sample_name=args.sample))
     if not hasattr(module, "main"):
         raise ConfigError(f"bench {args.part}: {module_name} has no main(json) entry point")
     return int(module.main(args.json))

@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from control.backend import check_limits
-from control.errors import ConfigError
+from metatwin.core.backend import check_limits
+from metatwin.core.errors import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,8 +66,8 @@ def parse_volts(text: str | None, n_ports: int) -> np.ndarray:
 
 
 def _config(args: argparse.Namespace) -> Any:
-    from twin.config import twin_config
-    from twin.overrides import parse_assignments
+    from metatwin.core.overrides import parse_assignments
+    from metatwin.twin.config import twin_config
 
     return twin_config(args.sample, parse_assignments(args.set))
 
@@ -81,7 +81,7 @@ def _emit(args: argparse.Namespace, out: dict[str, Any], lines: list[str]) -> No
 
 
 def _settle(args: argparse.Namespace) -> int:
-    from twin.backend import open_twin
+    from metatwin.twin.backend import open_twin
 
     cfg = _config(args)
     volts = parse_volts(args.volts, cfg.sample.n_ports)
@@ -95,7 +95,7 @@ def _settle(args: argparse.Namespace) -> int:
         dz = twin.node_dz_mm()
         sol = twin.network.solve(volts)
         if args.save_frames:
-            from twin.render import save_frames
+            from metatwin.twin.render import save_frames
 
             frame = twin.capture()
             save_frames(args.save_frames, frame.left, frame.right, {
@@ -121,14 +121,14 @@ def _settle(args: argparse.Namespace) -> int:
 
 
 def _response(args: argparse.Namespace) -> int:
-    from twin.backend import open_twin
-    from twin.dynamics import Damping, step_response
+    from metatwin.twin.backend import open_twin
+    from metatwin.twin.dynamics import Damping, step_response
 
     cfg = _config(args)
     volts = parse_volts(args.volts, cfg.sample.n_ports)
     before = parse_volts(args.from_volts, cfg.sample.n_ports)
     damping = Damping() if args.zeta is None else Damping(zeta=args.zeta)
-    sim = cfg.sim  # the twin's model (default corot: twin.dynamics_corot; superelement: twin.dynamics)
+    sim = cfg.sim  # the twin's model (default corot: metatwin.twin.dynamics_corot; superelement: metatwin.twin.dynamics)
     twin = open_twin(cfg.sample, field=cfg.field, perturbation=cfg.perturbation, camera=cfg.camera,
                      sim=sim)  # the twin's own network and condensed model (nothing rendered)
     a = twin.network.current_matrix
@@ -147,7 +147,7 @@ def _response(args: argparse.Namespace) -> int:
     if not math.isfinite(r.settle5_ms):
         lines.append(_unsettled(r.t_ms, r.node_dz_mm, r.final_dz_mm))
     if args.out:
-        from control.log import log_response
+        from metatwin.control.log import log_response
 
         folder = Path(args.out)
         folder.mkdir(parents=True, exist_ok=True)
@@ -174,7 +174,7 @@ def _unsettled(t_ms: Any, dz_mm: Any, final_mm: Any) -> str:
 
 
 def _network(args: argparse.Namespace) -> int:
-    from twin.actuation.network import build_network
+    from metatwin.core.network import build_network
 
     cfg = _config(args)
     volts = parse_volts(args.volts, cfg.sample.n_ports)
@@ -219,10 +219,10 @@ def _textures_to_files(spec: Any, out: Path) -> None:
 def _export(args: argparse.Namespace) -> int:
     import mujoco
 
-    from twin.config import twin_config
-    from twin.models.device import build_device
-    from twin.models.scene import add_scene
-    from twin.overrides import parse_assignments
+    from metatwin.core.overrides import parse_assignments
+    from metatwin.twin.config import twin_config
+    from metatwin.twin.models.device import build_device
+    from metatwin.twin.models.scene import add_scene
 
     cfg: Any = twin_config(args.sample, parse_assignments(args.set))
     spec, layout = build_device(cfg.sample, cfg.sim.render_ds_mm, cfg.perturbation.cut)

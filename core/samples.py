@@ -24,7 +24,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 
 def _positive(owner: str, **values: float) -> None:

@@ -1,10 +1,10 @@
-"""``metatwin rig ...``: serve (on the Pi), status (monitor a server), calibration, bench.
+"""``metatwin rig ...``: serve (on the Pi), status (monitor a server), calibration.
 
 - ``metatwin rig serve --bind HOST:PORT [--watchdog-ms N] [--emulate] [--sample S]``
 - ``metatwin rig status --rig HOST:PORT [--sample S] [--json]``: a monitor's read-back
 - ``metatwin rig calibration [FILE] [--sample S] [--json]``: check a calibration file
-- ``metatwin rig bench [--json] [--n N] [--twin-n N]``: loopback round trip and HIL overhead
-  (``metatwin bench rig [--json]`` runs the same with the defaults)
+
+The rig's benchmark is ``metatwin bench rig`` (:mod:`metatwin.control.bench_rig`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import json
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
     """Add this package's subcommands to the ``metatwin`` parser."""
-    from rig import server
+    from metatwin.rig import server
 
     rig = sub.add_parser("rig", help="the real rig: Pi server, link status, calibration, benchmark")
     rsub = rig.add_subparsers(dest="rig_command", required=True, parser_class=type(rig))
@@ -36,27 +36,19 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     cal.add_argument("--json", action="store_true", help="print as JSON")
     cal.set_defaults(func=_calibration)
 
-    bench = rsub.add_parser("bench", help="loopback round-trip time and HIL overhead")
-    bench.add_argument("--json", action="store_true", help="print the result as JSON")
-    bench.add_argument("--n", type=int, default=500, help="commands per measurement (default 500)")
-    bench.add_argument("--twin-n", type=int, default=30, metavar="N",
-                       help="twin evaluations each way for the HIL-over-twin cost (0: skip the twin; default 30)")
-    bench.add_argument("--sample", default="4x4", help="sample preset (default 4x4)")
-    bench.set_defaults(func=_bench)
-
 
 def _serve(args: argparse.Namespace) -> int:
-    from rig import server
+    from metatwin.rig import server
 
     return server.run(args)
 
 
 def _status(args: argparse.Namespace) -> int:
-    from control.backend import Limits
-    from rig.client import RigClient
-    from rig.protocol import parse_host_port
-    from twin.actuation.network import build_network
-    from twin.samples import get_sample
+    from metatwin.core.backend import Limits
+    from metatwin.core.network import build_network
+    from metatwin.core.samples import get_sample
+    from metatwin.rig.client import RigClient
+    from metatwin.rig.protocol import parse_host_port
 
     host, port = parse_host_port(args.rig)
     matrix = build_network(get_sample(args.sample)).current_matrix
@@ -78,8 +70,8 @@ def _status(args: argparse.Namespace) -> int:
 
 
 def _calibration(args: argparse.Namespace) -> int:
-    from rig.amplifier import load_config
-    from twin.samples import get_sample
+    from metatwin.core.samples import get_sample
+    from metatwin.rig.amplifier import load_config
 
     config = load_config(args.file)
     sample = get_sample(args.sample)
@@ -99,14 +91,3 @@ def _calibration(args: argparse.Namespace) -> int:
               f"[{r['volts_min']:.3f}, {r['volts_max']:.3f}] V  safe count {r['safe_count']} "
               f"-> {r['safe_volts']:.3f} V")
     return 0
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from control.errors import ConfigError
-    from rig.bench import main
-
-    if args.n < 20:
-        raise ConfigError(f"--n must be at least 20, got {args.n}")
-    if args.twin_n < 0:
-        raise ConfigError(f"--twin-n must be >= 0, got {args.twin_n}")
-    return main(args.json, n=args.n, twin_n=args.twin_n, sample_name=args.sample)

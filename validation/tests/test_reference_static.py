@@ -1,7 +1,7 @@
 """The fine reference's static solver (``twin/reference_static.py``): Newton on MuJoCo's own rod
 forces. Its tangent is held to dense finite differences (every coupling inside the pattern), its
 answers to zero residual, stability and path independence, and the stored refinement study
-(``tests/data/fine_static.json``, made by ``python -m twin.reference_static --out ...``) to the
+(``validation/data/fine_static.json``, made by ``python -m validation.reference_static --out ...``) to the
 twin issue's "mesh refinement changes the fine serpentine result by < 2% at the default
 resolution" and the fast model's 5%.
 """
@@ -13,13 +13,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from twin.actuation.field import FieldSpec
-from twin.fidelity import beam_currents_for
-from twin.reference import FineModel, FineSettings
-from twin.reference_static import DEFAULT_DS_MM, FD_STEP, FineStatics
-from twin.samples import get_sample
+from metatwin.core.samples import get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from validation.fidelity import beam_currents_for
+from validation.reference import FineModel, FineSettings
+from validation.reference_static import DEFAULT_DS_MM, FD_STEP, FineStatics
 
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).resolve().parent.parent / "data"
 
 
 def _joint_names(st: FineStatics) -> list[str]:
@@ -121,8 +121,8 @@ def test_the_corotational_beam_meets_the_converged_fine_rods():
     """Two independent discretisations meet: the corotational model with 0.175 mm pieces and
     MuJoCo's rods at ds 0.0125 mm within 0.5% at every current (0.15%); with the default 0.7 mm
     pieces within the issue's 5% (4.7% at 27.5 mA, README)."""
-    from twin.fidelity import fast_beam
-    from twin.statics.corot_solver import PIECE_MM
+    from metatwin.twin.statics.corot_solver import PIECE_MM
+    from validation.fidelity import fast_beam
 
     ref = _static_beam()
     finest = ref[min(ref)]
@@ -134,7 +134,7 @@ def test_the_corotational_beam_meets_the_converged_fine_rods():
 
 
 def test_the_time_stepped_reference_agrees_with_the_static_one_where_its_creep_is_fast():
-    """The stored time-stepped beam (ds 0.1 mm, tests/data/fine_reference.json) against the static
+    """The stored time-stepped beam (ds 0.1 mm, validation/data/fine_reference.json) against the static
     solve at the same ds: within 0.5% at 5 and 27.5 mA (0.13%, 0.06%); at 0.05 and 0.5 mA its
     extrapolated creep overshoots (2.3%, 3.9%; README)."""
     stepped = json.loads((DATA / "fine_reference.json").read_text())["single_beam"]
@@ -147,7 +147,7 @@ def test_the_time_stepped_reference_agrees_with_the_static_one_where_its_creep_i
 @pytest.mark.slow
 def test_the_static_reference_reproduces_its_data():
     """``beam_cases`` at ds 0.1 mm (~1 min) gives the stored answers."""
-    from twin.reference_static import beam_cases
+    from validation.reference_static import beam_cases
 
     again = {c["current_ma"]: c["node_dz_mm"] for c in beam_cases((0.1,))[0]["cases"]}  # type: ignore[union-attr]
     for i, z in _static_beam()[0.1].items():
@@ -157,11 +157,11 @@ def test_the_static_reference_reproduces_its_data():
 def test_the_static_2x2_agrees_with_the_time_stepped_one_and_the_corotational_model():
     """The 2x2 mesh at ds 0.1 mm (gravity on, from the 0 V state, the static paths on stable
     states): the static solve and the stored time-stepped settle
-    (tests/data/fine_reference_2x2.json) within 1.5% of the case's largest displacement
+    (validation/data/fine_reference_2x2.json) within 1.5% of the case's largest displacement
     (0.96-1.22%), and the corotational model within the issue's 5% of the static answer
     (3.7-4.3%; README, The 2x2 mesh)."""
-    from twin.fidelity import fast_mesh
-    from twin.statics.corot_solver import PIECE_MM
+    from metatwin.twin.statics.corot_solver import PIECE_MM
+    from validation.fidelity import fast_mesh
 
     static = _static_mesh("cases")[0.1]
     stepped = json.loads((DATA / "fine_reference_2x2.json").read_text())["mesh"][0]
@@ -184,8 +184,8 @@ def test_a_saddle_of_the_2x2_descends_to_the_stable_state_of_the_load_path():
     ``stabilise`` descends to a stable equilibrium (forces balanced to 1e-9 mN, edges at their
     length), within 1% of the one the ds 0.1 mm rods' own path reaches by leaving its unstable
     branch (stored; 0.3%). ~4 min."""
-    from twin.actuation.network import build_network
-    from twin.reference_static import transfer
+    from metatwin.core.network import build_network
+    from validation.reference_static import transfer
 
     s = get_sample("2x2-nonlinear")
     coarse, fine = (FineStatics(FineModel(s, FieldSpec(), FineSettings(ds_mm=ds, mass_scale=1.0))) for ds in (0.2, 0.1))
@@ -215,7 +215,7 @@ def test_a_state_transferred_to_the_same_resolution_is_the_same_state():
     """``transfer`` between two models of one resolution gives back every coordinate (the
     edge rotations it interpolates reproduce the edges they came from), on a 2x2 with a cut beam
     (rods with a free end, whose last edge has a twist) sagging under its weight."""
-    from twin.reference_static import transfer
+    from validation.reference_static import transfer
 
     s = get_sample("2x2-nonlinear")
     make = lambda: FineStatics(FineModel(s, FieldSpec(), FineSettings(ds_mm=0.5, mass_scale=1.0),  # noqa: E731
@@ -233,7 +233,7 @@ def test_a_coarse_answer_refined_is_the_finer_rods_own_answer(current_ma):
     rods reached along their own load path (the stored refinement study), at a small load, where
     the transferred state's errors outweigh the load, and in the stiffening range, where the two
     resolutions differ by ~20%."""
-    from twin.reference_static import transfer
+    from validation.reference_static import transfer
 
     coarse, fine = _beam_statics(0.4), _beam_statics(0.2)
     cur = beam_currents_for(fine.fine.sample, "row3", current_ma)
@@ -264,7 +264,7 @@ def test_slight_bends_are_straightened_and_nothing_else_moves():
     that the first point past the arc's end is bent by less than MuJoCo's threshold: afterwards no
     point is bent by less than it (but not at all), and the one point moved (the arc's last)
     moved by less than 0.1 um."""
-    from twin.models.device import STRAIGHT_BELOW_RAD, _bends, straighten_slight_bends
+    from metatwin.twin.models.device import STRAIGHT_BELOW_RAD, _bends, straighten_slight_bends
 
     r, ds = 0.3, 0.025
     a = 0.001  # mm of the first straight edge that lie on the arc: a bend of ~a^2 / (2 r ds) = 7e-5 rad
@@ -316,8 +316,8 @@ def test_the_corotational_2x2_is_within_1_percent_of_the_converged_fine_rods():
     the stable states of their load paths: the corotational model (0.7 mm pieces) within
     0.21-0.61% of the largest displacement on all three cases (README); against the same rods at
     ds 0.1 mm it is 3.7-4.3% (their mesh error)."""
-    from twin.fidelity import fast_mesh
-    from twin.statics.corot_solver import PIECE_MM
+    from metatwin.twin.statics.corot_solver import PIECE_MM
+    from validation.fidelity import fast_mesh
 
     mesh = _static_mesh("cases")
     finest = mesh[min(mesh)]["cases"]
@@ -335,7 +335,7 @@ def test_the_corotational_2x2_follows_the_converged_fine_rods_along_the_load_pat
     paths end within 1% of the fine rods' largest displacement (0.13-0.87%), the slack drive's two
     ends 24% apart included (its path dependence is the physics'). Every fine end is a stable
     state (the path from the 0 V state to the taut drive leaves an unstable branch once)."""
-    from twin.fidelity import PathSpec, corot_paths
+    from validation.fidelity import PathSpec, corot_paths
 
     checks = _static_mesh("paths")[DEFAULT_DS_MM]["paths"]
     assert len(checks) == 3

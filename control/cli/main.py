@@ -1,6 +1,6 @@
 """``metatwin`` command-line interface: one parser, subcommands registered by their modules.
 
-Every :class:`~control.errors.MetatwinError` becomes a one-line message on stderr and exit code 2.
+Every :class:`~metatwin.core.errors.MetatwinError` becomes a one-line message on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -9,17 +9,15 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from control.errors import MetatwinError
+from metatwin.core.errors import MetatwinError
 
 Register = Callable[[argparse._SubParsersAction], None]
 
 
 def _registrars() -> list[Register]:
-    from control import cli_control, cli_vision
-    from rig import cli_rig
-    from twin import cli_twin
+    from metatwin.control.cli import rig, run, twin, vision
 
-    return [cli_twin.register, cli_vision.register, cli_control.register, cli_rig.register]
+    return [twin.register, vision.register, run.register, rig.register]
 
 
 class _Parser(argparse.ArgumentParser):

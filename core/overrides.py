@@ -12,7 +12,7 @@ import typing
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
 T = TypeVar("T")
 

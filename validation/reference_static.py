@@ -1,6 +1,6 @@
 """The fine reference's equilibria by Newton on MuJoCo's own rod forces, not by time stepping.
 
-The fine MuJoCo rods (``twin.reference.FineModel``) creep towards equilibrium over ~10^4 steps
+The fine MuJoCo rods (``validation.reference.FineModel``) creep towards equilibrium over ~10^4 steps
 (DESIGN.md §7), and the time-stepped settle stops on an extrapolation of that creep. This module
 finds the same rods' static equilibrium directly: the unknowns are MuJoCo's own coordinates (every
 free vertex's three slides and every unclamped edge's twist hinge) and the Lagrange multipliers of
@@ -44,7 +44,7 @@ pseudo-transient continuation takes out the transferred state's stiff errors, th
 homotopy). A refined answer is the finer rods' own load-path answer (tested), in seconds to
 minutes where the finer rods' own path took up to 17 min a current.
 
-``python -m twin.reference_static --out tests/data/fine_static.json`` makes the refinement study
+``python -m validation.reference_static --out validation/data/fine_static.json`` makes the refinement study
 the tests read (one beam at ds 0.2 ... 0.0125 mm, the 2x2 mesh's cases at 0.1 ... 0.0125 mm and
 its load-path checks at 0.1 ... 0.025 mm).
 
@@ -68,8 +68,8 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation, Slerp
 
-from twin.models.device import RodPiece
-from twin.reference import FineModel
+from metatwin.twin.models.device import RodPiece
+from validation.reference import FineModel
 
 F64 = NDArray[np.float64]
 
@@ -129,7 +129,7 @@ class StaticResult:
 
 
 class FineStatics:
-    """Static equilibria of a :class:`twin.reference.FineModel`'s rods (see the module docstring).
+    """Static equilibria of a :class:`validation.reference.FineModel`'s rods (see the module docstring).
     The model's ``data`` is this object's workspace: it holds the last evaluated state."""
 
     def __init__(self, fine: FineModel):
@@ -665,7 +665,7 @@ def transfer(src: FineStatics, q: F64, dst: FineStatics) -> F64:
 # --- reference data ------------------------------------------------------------------------------
 
 #: the fine rods' default resolution for equilibria (mm): halving it changes the beam's answer by
-#: at most 1.2% up to 27.5 mA (the twin issue asks < 2%; tests/data/fine_static.json)
+#: at most 1.2% up to 27.5 mA (the twin issue asks < 2%; validation/data/fine_static.json)
 DEFAULT_DS_MM = 0.025
 #: the rod edge lengths of the static beam reference (mm), coarsest first, down to half the
 #: default: its load path is followed at the first, and every answer refined onto the others in
@@ -676,7 +676,7 @@ BEAM_DS_MM: tuple[float, ...] = (0.2, 0.1, 0.05, 0.025, 0.0125)
 MESH_DS_MM: tuple[float, ...] = (0.1, 0.05, 0.025, 0.0125)
 #: the load-path checks' (down to the default resolution; paths at 0.1 mm, 0.5-9 min each)
 PATHS_DS_MM: tuple[float, ...] = (0.1, 0.05, 0.025)
-#: the load-path checks of the time-stepped reference (``tests/data/fine_paths_2x2.json``):
+#: the load-path checks of the time-stepped reference (``validation/data/fine_paths_2x2.json``):
 #: (target volts, the index of the random drive of ``default_rng(0)`` the via path starts from)
 MESH_PATHS: tuple[tuple[tuple[float, ...], int], ...] = (
     ((3.0, 0.0, 0.0, 0.0, 3.0, 0.0, 0.0, 0.0), 2),
@@ -701,10 +701,10 @@ def beam_cases(ds_mm: tuple[float, ...],
     reference's single-beam case) under several currents, each solved from the previous one at
     the first resolution of ``ds_mm`` and refined onto the others in turn: one entry per
     resolution."""
-    from twin.actuation.field import FieldSpec
-    from twin.fidelity import beam_currents_for
-    from twin.reference import FineSettings
-    from twin.samples import get_sample
+    from metatwin.core.samples import get_sample
+    from metatwin.twin.actuation.field import FieldSpec
+    from validation.fidelity import beam_currents_for
+    from validation.reference import FineSettings
 
     sample = get_sample("1x8-beams")
     models = [FineStatics(FineModel(sample, FieldSpec(), FineSettings(ds_mm=ds, gravity=False, mass_scale=1.0),
@@ -730,15 +730,15 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
     first resolution of ``ds_mm`` and refined onto the others in turn; node heights relative to
     the 0 V state of the same resolution (mm). One entry per resolution, with ``what``:
 
-    - ``cases``: each of ``twin.reference.MESH_VOLTS_2X2`` from the 0 V state;
+    - ``cases``: each of ``validation.reference.MESH_VOLTS_2X2`` from the 0 V state;
     - ``paths``: the load-path checks (``MESH_PATHS``): the random via drive from the 0 V
       state (``via``), the target from there (``via_step``; quasi-statically, so it is also the
       slow ramp's end) and from the 0 V state (``direct``).
     """
-    from twin.actuation.field import FieldSpec
-    from twin.fidelity import PathSpec
-    from twin.reference import MESH_VOLTS_2X2, FineSettings
-    from twin.samples import get_sample
+    from metatwin.core.samples import get_sample
+    from metatwin.twin.actuation.field import FieldSpec
+    from validation.fidelity import PathSpec
+    from validation.reference import MESH_VOLTS_2X2, FineSettings
 
     if what not in ("cases", "paths"):
         raise ValueError(f"mesh_cases: what is 'cases' or 'paths', got {what!r}")
@@ -770,7 +770,7 @@ def mesh_cases(ds_mm: tuple[float, ...], what: str = "cases",
                 for r, b in zip(rs, bases, strict=True)]
 
     if what == "cases":
-        from twin.actuation.network import build_network
+        from metatwin.core.network import build_network
 
         net = build_network(sample)
         per_ds: list[list[dict[str, object]]] = [[] for _ in ds_mm]
@@ -817,7 +817,7 @@ def main(argv: list[str] | None = None) -> int:
     import json
     from pathlib import Path
 
-    p = argparse.ArgumentParser(prog="python -m twin.reference_static", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m validation.reference_static", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--what", choices=("beam", "mesh", "paths", "all"), default="all",
                    help="beam: one beam; mesh: the 2x2 under MESH_VOLTS_2X2; paths: the 2x2's load-path checks")

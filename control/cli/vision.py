@@ -9,7 +9,7 @@
   pair ``REFDIR/left.png`` + ``REFDIR/right.png``; exit 1 when the frame is rejected as a whole.
 
 The measure path never imports MuJoCo; the twin is loaded only for ``calibrate --backend twin``.
-``metatwin bench vision`` lives in :mod:`control.vision.bench` (dispatched by ``control.cli_control``).
+``metatwin bench vision`` lives in :mod:`metatwin.control.vision.bench` (dispatched by ``metatwin.control.cli.run``).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from control.errors import ConfigError
+from metatwin.core.errors import ConfigError
 
-DISTORTIONS = ("none", "k1", "k1k2", "full")  # control.vision.calibration.DISTORTION_MODELS (cv2-free here)
+DISTORTIONS = ("none", "k1", "k1k2", "full")  # metatwin.control.vision.calibration.DISTORTION_MODELS (cv2-free here)
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,unused-ignore]
@@ -76,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 
 
 def _board(args: argparse.Namespace) -> Any:
-    from control.vision.board import BoardSpec
+    from metatwin.control.vision.board import BoardSpec
 
     parts = args.board.lower().split("x")
     if len(parts) != 2 or not all(x.isdigit() for x in parts):
@@ -85,8 +85,8 @@ def _board(args: argparse.Namespace) -> Any:
 
 
 def _calibrate(args: argparse.Namespace) -> int:
-    from control.vision.board import BoardSpec
-    from control.vision.calibration import CalibrationLimits, calibrate_stereo, save_calibration
+    from metatwin.control.vision.board import BoardSpec
+    from metatwin.control.vision.calibration import CalibrationLimits, calibrate_stereo, save_calibration
 
     if args.poses < 3:
         raise ConfigError(f"--poses must be at least 3, got {args.poses}")
@@ -138,16 +138,16 @@ def _calibrate(args: argparse.Namespace) -> int:
 
 
 def _pairs_from_folder(folder: str) -> list[tuple[np.ndarray, np.ndarray]]:
-    from control.vision.images import pair_folder, read_pair
+    from metatwin.control.vision.images import pair_folder, read_pair
 
     return [read_pair(a, b, role="calibration") for a, b in pair_folder(folder)]
 
 
 def _pairs_from_twin(args: argparse.Namespace) -> tuple[list[tuple[np.ndarray, np.ndarray]], Any]:
-    from control.vision.twin_source import render_board_pairs
-    from twin.cameras import camera_for
-    from twin.overrides import apply_overrides, parse_assignments
-    from twin.samples import get_sample
+    from metatwin.control.vision.twin_source import render_board_pairs
+    from metatwin.core.overrides import apply_overrides, parse_assignments
+    from metatwin.core.samples import get_sample
+    from metatwin.twin.cameras import camera_for
 
     overrides = parse_assignments(args.set)
     sample = get_sample(args.sample)
@@ -159,8 +159,8 @@ def _pairs_from_twin(args: argparse.Namespace) -> tuple[list[tuple[np.ndarray, n
 
 
 def _pairs_from_rig(args: argparse.Namespace, board: Any) -> list[tuple[np.ndarray, np.ndarray]]:
-    from control.vision.collect import collect_pairs
-    from rig.cameras import CameraSpec, open_stereo
+    from metatwin.control.vision.collect import collect_pairs
+    from metatwin.rig.cameras import CameraSpec, open_stereo
 
     def spec(text: str) -> CameraSpec:
         return CameraSpec(int(text) if text.isdigit() else text, args.width, args.height)
@@ -202,7 +202,7 @@ def _calibration_summary(cal: Any, n_given: int, source: str, distortion: str, o
 
 
 def _ideal_errors(cal: Any, camera: Any) -> dict[str, float]:
-    from control.vision.twin_source import ideal_calibration
+    from metatwin.control.vision.twin_source import ideal_calibration
 
     ideal = ideal_calibration(camera)
     errs = {}
@@ -220,9 +220,9 @@ def _ideal_errors(cal: Any, camera: Any) -> dict[str, float]:
 
 
 def _measure_sample(args: argparse.Namespace) -> Any:
-    from control.vision.images import read_truth
-    from twin.overrides import apply_overrides, parse_assignments
-    from twin.samples import get_sample
+    from metatwin.control.vision.images import read_truth
+    from metatwin.core.overrides import apply_overrides, parse_assignments
+    from metatwin.core.samples import get_sample
 
     name = args.sample
     if name is None:
@@ -238,8 +238,8 @@ def _measure_sample(args: argparse.Namespace) -> Any:
 
 def _reference_pair(folder: str) -> tuple[np.ndarray, np.ndarray]:
     """REFDIR's flat pair: left.png + right.png, or the average of its left_<tag>/right_<tag> pairs."""
-    from control.vision.collect import average_images
-    from control.vision.images import frame_folder, pair_folder, read_pair
+    from metatwin.control.vision.collect import average_images
+    from metatwin.control.vision.images import frame_folder, pair_folder, read_pair
 
     d = Path(folder)
     if d.is_dir() and not (d / "left.png").is_file() and any(d.glob("left_*")):
@@ -250,9 +250,9 @@ def _reference_pair(folder: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _measure(args: argparse.Namespace) -> int:
-    from control.vision.calibration import load_calibration
-    from control.vision.images import read_pair, read_truth
-    from control.vision.measure import make_reference, measure
+    from metatwin.control.vision.calibration import load_calibration
+    from metatwin.control.vision.images import read_pair, read_truth
+    from metatwin.control.vision.measure import make_reference, measure
 
     sample = _measure_sample(args)
     cal = load_calibration(args.calibration)

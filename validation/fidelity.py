@@ -1,13 +1,13 @@
-"""``python -m twin.fidelity``: the fast model against the fine reference data, and its linearity.
+"""``python -m validation.fidelity``: the fast model against the fine reference data, and its linearity.
 
 Prints the figures the README quotes in "Where they disagree" and "Linearity":
 
 - one ``1x8-beams`` beam (row 3, no gravity): the fast model's midpoint height at the reference
-  currents, from flat and warm (continuation in current), against ``tests/data/fine_reference.json``;
+  currents, from flat and warm (continuation in current), against ``validation/data/fine_reference.json``;
 - the ``2x2-nonlinear`` mesh (gravity on, and off): node heights against
-  ``tests/data/fine_reference_2x2.json``;
+  ``validation/data/fine_reference_2x2.json``;
 - the same beam and the 2x2 against the static solve of the fine rods at several resolutions
-  (``tests/data/fine_static.json``, ``twin.reference_static``), with the corotational model at
+  (``validation/data/fine_static.json``, ``validation.reference_static``), with the corotational model at
   its pieces and at 0.175 mm;
 - linearity: C by least squares on 60 random drives within the limits, max and RMS error of
   u = C V on 30 others, as fractions of L, for the 4x4 and the 2x2;
@@ -33,15 +33,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from control.errors import DeviceError
-from twin.actuation.field import FieldSpec
-from twin.actuation.network import build_network
-from twin.samples import Sample, get_sample
-from twin.statics import corot_solver
-from twin.statics.chord import ChordLaw
-from twin.statics.solver import TangentCache, build_reduced, solve_static
+from metatwin.core.errors import DeviceError
+from metatwin.core.network import build_network, random_drive
+from metatwin.core.samples import Sample, get_sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.statics import corot_solver
+from metatwin.twin.statics.chord import ChordLaw
+from metatwin.twin.statics.solver import TangentCache, build_reduced, solve_static
 
-DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
+DATA = Path(__file__).resolve().parent / "data"
 
 
 def beam_currents_for(sample: Sample, chain: str, current_ma: float) -> NDArray[np.float64]:
@@ -87,12 +87,6 @@ def fast_mesh(sample_name: str, volts: list[list[float]], law: ChordLaw | None =
     q0 = solve(red, np.zeros(len(s.beams))).q
     nodes = red.node_dof[:, 2]
     return [solve(red, a @ np.asarray(v, dtype=float), q0).q[nodes] - q0[nodes] for v in volts]
-
-
-def random_drive(rng: np.random.Generator, current_matrix: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Port volts uniform in 0-4 V, scaled down onto the 27.5 mA limit where they pass it."""
-    v = rng.uniform(0.0, 4.0, current_matrix.shape[1])
-    return np.asarray(v * min(1.0, 27.5 / float(np.abs(current_matrix @ v).max())))
 
 
 def linearity(sample_name: str, law: ChordLaw | None = None, n_fit: int = 60, n_test: int = 30,
@@ -175,7 +169,7 @@ def path_spread(sample_name: str, volts: list[float], n_paths: int = 6, seed: in
 
 @dataclass(frozen=True)
 class PathSpec:
-    """The load paths of the fine reference's path check (``twin.reference.path_cases``): to
+    """The load paths of the fine reference's path check (``validation.reference.path_cases``): to
     ``target_volts`` from the 0 V state (``direct``), and from the state under a random drive
     (the ``via_index``-th :func:`random_drive` of ``default_rng(via_seed)``) in one step
     (``via_step``) or in ``ramp_steps`` equal steps of the currents (``via_ramp``)."""
@@ -221,11 +215,11 @@ def corot_paths(spec: PathSpec, piece_mm: float = corot_solver.PIECE_MM) -> dict
 def corot_step_ends(spec: PathSpec, zetas: tuple[float, ...] = (0.3, 0.1), duration_ms: float = 300.0,
                     dt_ms: float = 0.25, piece_mm: float = corot_solver.PIECE_MM) -> list[dict[str, Any]]:
     """Where the corotational model's *damped time response* to a sudden step to the target
-    comes to rest (``twin.dynamics_corot``), from the 0 V state (``direct``) and from the via
+    comes to rest (``metatwin.twin.dynamics_corot``), from the 0 V state (``direct``) and from the via
     drive's state (``via_step``), for each damping ratio: node heights (mm, from the 0 V state)
     after ``duration_ms``, and how far they moved over its last 10 ms (mm)."""
-    from twin.dynamics import Damping
-    from twin.dynamics_corot import damped_step
+    from metatwin.twin.dynamics import Damping
+    from metatwin.twin.dynamics_corot import damped_step
 
     s = get_sample(spec.sample)
     red, solve = _model(s, True, None, piece_mm)
@@ -248,11 +242,11 @@ def first_modes(sample_name: str) -> dict[str, float]:
     """First natural frequencies (Hz) of the flat, unloaded sample without gravity: the fine
     linear frame mesh with its own vertex masses at ds 0.1 and 0.05 mm (the reference), the
     corotational model with its lumped masses, the superelements with their Guyan mass."""
-    from twin.dynamics import first_frequency_hz as superelement_f1
-    from twin.dynamics_corot import first_frequency_hz as corot_f1
-    from twin.dynamics_corot import lumped_mass_mg
-    from twin.statics.linear_mesh import linear_first_frequency_hz
-    from twin.statics.solver import Assembler, element_loads
+    from metatwin.twin.dynamics import first_frequency_hz as superelement_f1
+    from metatwin.twin.dynamics_corot import first_frequency_hz as corot_f1
+    from metatwin.twin.dynamics_corot import lumped_mass_mg
+    from metatwin.twin.statics.linear_mesh import linear_first_frequency_hz
+    from metatwin.twin.statics.solver import Assembler, element_loads
 
     s = get_sample(sample_name)
     zero = np.zeros(len(s.beams))
@@ -290,7 +284,7 @@ def node_compliance(sample_name: str, volts: list[float], via_volts: list[float]
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m twin.fidelity", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m validation.fidelity", description=__doc__.split("\n")[0])
     p.add_argument("--chord-eps", type=float, default=float("inf"))
     p.add_argument("--chord-post-ratio", type=float, default=1.0)
     p.add_argument("--piece-mm", type=float, default=corot_solver.PIECE_MM)
@@ -321,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
                 row[f"corot_{p:g}mm_mm"] = beams[p][row["current_ma"]]
         for row, c in zip(out["mesh"], fast_mesh(mesh["sample"], vs, piece_mm=args.piece_mm), strict=True):
             row[f"corot_{args.piece_mm:g}mm_mm"] = c.tolist()
-        static_file = DATA / "fine_static.json"  # the fine rods' static solve (twin.reference_static)
+        static_file = DATA / "fine_static.json"  # the fine rods' static solve (validation.reference_static)
         if static_file.exists():
             static = json.loads(static_file.read_text())
             small = fast_beam(currents, piece_mm=0.175)
@@ -390,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"corot {label}: node heights reached along 7 load paths spread by {ps['spread_mm']:.4f} mm"
                   f" ({100 * ps['spread_over_max_u']:.1f}% of the largest)")
     for check in out.get("load_paths_2x2", []):
-        print(f"2x2 load paths to {check['target_volts']} (twin.reference --what paths; via random drive "
+        print(f"2x2 load paths to {check['target_volts']} (validation.reference --what paths; via random drive "
               f"{check['via_index']}, ramp of {check['ramp_steps']}):")
         for k in ("direct", "via_step", "via_ramp"):
             if k in check and (k != "via_ramp" or check["ramp_steps"] > 1):

@@ -16,9 +16,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
-from control.errors import ConfigError
-from twin.geometry import beam_length_mm, serpentine_centerline
-from twin.samples import Sample
+from metatwin.core.errors import ConfigError
+from metatwin.core.geometry import beam_length_mm, serpentine_centerline
+from metatwin.core.samples import Sample
 
 
 def beam_resistances_ohm(sample: Sample) -> NDArray[np.float64]:
@@ -116,3 +116,10 @@ def build_network(sample: Sample, cut: tuple[str, ...] = ()) -> Network:
     full = np.vstack([node_matrix, np.eye(p)])  # (K+P, P): potentials per port volt
     current = (sp.diags(g * 1e3) @ inc @ full)  # mA per V
     return Network(sample, res, g, inc, node_matrix, np.asarray(current))
+
+
+def random_drive(rng: np.random.Generator, current_matrix: NDArray[np.float64]) -> NDArray[np.float64]:
+    """A random drive within the paper's limits: port volts uniform in 0-4 V, scaled down onto the
+    27.5 mA beam-current limit where they pass it (``current_matrix``: (B, P) mA per V)."""
+    v = rng.uniform(0.0, 4.0, current_matrix.shape[1])
+    return np.asarray(v * min(1.0, 27.5 / float(np.abs(current_matrix @ v).max())))

@@ -1,6 +1,6 @@
 """The fine reference: the serpentine beams as MuJoCo 4 flex rods, settled by time stepping.
 
-This is the physics the fast model (``twin.statics``) is checked against, not what the loops use:
+This is the physics the fast model (``metatwin.twin.statics``) is checked against, not what the loops use:
 every row and column is one discrete elastic rod (box section of the PI ribbon, rest shape = the
 serpentine, length kept by edge equality constraints), ports pinned, rows and columns tied at the
 crossings; the Lorentz force ``I dl x B(x)`` is recomputed every step from the *current* edge
@@ -14,7 +14,7 @@ checks and the remaining gap (limit - current) is below ``gap_frac`` of the defl
 reported is the extrapolated limit, with the gap alongside. A run that hits ``max_steps`` is
 reported as not converged, never silently accepted.
 
-``python -m twin.reference --out tests/data/fine_reference.json`` regenerates the reference data
+``python -m validation.reference --out validation/data/fine_reference.json`` regenerates the reference data
 that the fast model is tested against (the single beams take ~30 min, the 2x2 mesh
 (``--what mesh``) ~1 h on 2 cores). ``--what paths`` is the load-path check: whether the fine 2x2
 ends in one state along a slow ramp, a sudden step and a start from rest (:func:`path_cases`),
@@ -22,7 +22,7 @@ and whether the state the reference's own undamped step reaches is an equilibriu
 (:func:`zero_step_case`, alone with ``--what zero-step``).
 
 The same rods' static equilibria, without the creep and its extrapolation, and at resolutions a
-time-stepped settle cannot reach: ``twin.reference_static`` (Newton on MuJoCo's own forces).
+time-stepped settle cannot reach: ``validation.reference_static`` (Newton on MuJoCo's own forces).
 """
 
 from __future__ import annotations
@@ -40,12 +40,12 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from twin.actuation.field import FieldSpec, field_at
-from twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
-from twin.fidelity import DATA, SLACK_DRIVE_2X2, PathSpec, beam_currents_for, corot_paths
-from twin.models.device import RodPiece, device_xml, nodes_on_rods
-from twin.samples import Sample, get_sample
-from twin.statics.superelement import GRAVITY_MM_MS2
+from metatwin.core.samples import Sample, get_sample
+from metatwin.twin.actuation.field import FieldSpec, field_at
+from metatwin.twin.actuation.lorentz import edge_forces_mn, vertex_forces_mn
+from metatwin.twin.models.device import RodPiece, device_xml, nodes_on_rods
+from metatwin.twin.statics.superelement import GRAVITY_MM_MS2
+from validation.fidelity import DATA, SLACK_DRIVE_2X2, PathSpec, beam_currents_for, corot_paths
 
 
 @dataclass(frozen=True)
@@ -54,8 +54,8 @@ class FineSettings:
 
     ``ds_mm`` defaults to the time-stepped reference's resolution, 0.1 mm, where a settle takes
     minutes; it is 8.8-16% stiff at large loads. The fine rods' equilibria are converged at
-    ``twin.reference_static.DEFAULT_DS_MM`` (0.025 mm: halving it changes them by <= 1.2%), which the
-    static solve reaches by nested refinement (``twin.reference_static.refine``)."""
+    ``validation.reference_static.DEFAULT_DS_MM`` (0.025 mm: halving it changes them by <= 1.2%), which the
+    static solve reaches by nested refinement (``validation.reference_static.refine``)."""
 
     ds_mm: float = 0.1
     timestep_ms: float = 0.1
@@ -234,7 +234,7 @@ def mesh_cases(sample_name: str = "2x2-nonlinear", volts: tuple[tuple[float, ...
                ds_mm: float = 0.1, timestep_ms: float = 0.1, mass_scale: float = 100.0) -> dict[str, object]:
     """Fine reference of a whole mesh (gravity on) under several port-voltage vectors: node
     displacements relative to the 0 V state."""
-    from twin.actuation.network import build_network
+    from metatwin.core.network import build_network
 
     sample = get_sample(sample_name)
     net = build_network(sample)
@@ -266,7 +266,7 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
     """Does the fine model end in one state whatever the load path? Node heights (mm, absolute)
     under ``target_volts`` reached along three paths, each settled by the module's criterion:
 
-    - ``via_ramp``: from rest to a random drive (``twin.fidelity.random_drive``, the
+    - ``via_ramp``: from rest to a random drive (``metatwin.core.network.random_drive``, the
       ``via_index``-th of ``default_rng(via_seed)``), then to the target in ``ramp_steps`` equal
       steps of the currents, each settled: a quasi-static load path, as the corotational model's
       warm settles follow;
@@ -278,7 +278,7 @@ def path_cases(sample_name: str = "2x2-nonlinear", target_volts: tuple[float, ..
 
     The corotational model's answers along the same paths are alongside (``corot_*``: node heights
     from its 0 V state, mm); ``fine_*_dz_mm`` are the fine heights from the 0 V state of the mesh
-    reference data (``tests/data/fine_reference_2x2.json``) where its settings are these."""
+    reference data (``validation/data/fine_reference_2x2.json``) where its settings are these."""
     sample = get_sample(sample_name)
     spec = PathSpec(sample_name, target_volts, via_seed, via_index, ramp_steps)
     via, i_via, i_target, ramp = spec.currents()
@@ -368,7 +368,7 @@ def _index(text: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m twin.reference", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m validation.reference", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--ds", type=float, nargs="+", default=[0.1, 0.05], help="rod edge lengths (mm)")
     p.add_argument("--what", choices=("beam", "mesh", "all", "paths", "zero-step"), default="beam",
