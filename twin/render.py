@@ -194,8 +194,9 @@ def ideal_extrinsics(
 
 
 def save_frames(directory: str | Path, left: Image, right: Image, truth: dict[str, Any]) -> None:
-    """Write ``left.png``, ``right.png`` (RGB arrays, BGR on disk) and ``truth.json`` into
-    ``directory`` (created if needed). ``truth`` values may be numpy arrays."""
+    """Write ``left.png``, ``right.png`` (RGB arrays, BGR on disk), ``stereo.png`` (the pair side by
+    side at half size: the picture of the README) and ``truth.json`` into ``directory`` (created if
+    needed). ``truth`` values may be numpy arrays."""
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     for name, img in (("left", left), ("right", right)):
@@ -205,6 +206,10 @@ def save_frames(directory: str | Path, left: Image, right: Image, truth: dict[st
         path = out / f"{name}.png"
         if not cv2.imwrite(str(path), cv2.cvtColor(arr, cv2.COLOR_RGB2BGR)):
             raise DeviceError(f"save_frames: cannot write {path}")
+    pair = np.hstack([np.asarray(left), np.asarray(right)])
+    half = cv2.resize(pair, (pair.shape[1] // 2, pair.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    if not cv2.imwrite(str(out / "stereo.png"), cv2.cvtColor(half, cv2.COLOR_RGB2BGR)):
+        raise DeviceError(f"save_frames: cannot write {out / 'stereo.png'}")
     (out / "truth.json").write_text(json.dumps(_jsonable(truth), indent=2) + "\n")
 
 

@@ -84,8 +84,8 @@ def ask_operator(step: str) -> None:
                           "run it from a terminal") from None
 
 
-BENCH_MODULES = {"control": "metatwin.control.bench", "twin": "metatwin.twin.bench", "vision": "metatwin.control.vision.bench",
-                 "rig": "metatwin.control.bench_rig"}
+BENCH_MODULES = {"control": "metatwin.control.bench", "twin": "metatwin.twin.bench",
+                 "vision": "metatwin.control.vision.bench", "rig": "metatwin.control.bench_rig"}
 
 
 def _bench(args: argparse.Namespace) -> int:

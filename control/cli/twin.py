@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("settle", help="steady state of the twin under port voltages")
     _common(p)
     p.add_argument("--from-flat", action="store_true", help="start from the 0 V state (default: warm)")
-    p.add_argument("--save-frames", metavar="DIR", help="also render left.png, right.png, truth.json")
+    p.add_argument("--save-frames", metavar="DIR",
+                   help="also render left.png, right.png, stereo.png (the pair, half size), truth.json")
     p.set_defaults(func=_settle)
     p = sub.add_parser("response", help="time response of the twin to a voltage step")
     _common(p)
@@ -128,7 +129,8 @@ def _response(args: argparse.Namespace) -> int:
     volts = parse_volts(args.volts, cfg.sample.n_ports)
     before = parse_volts(args.from_volts, cfg.sample.n_ports)
     damping = Damping() if args.zeta is None else Damping(zeta=args.zeta)
-    sim = cfg.sim  # the twin's model (default corot: metatwin.twin.dynamics_corot; superelement: metatwin.twin.dynamics)
+    # the twin's model (default corot: metatwin.twin.dynamics_corot; superelement: metatwin.twin.dynamics)
+    sim = cfg.sim
     twin = open_twin(cfg.sample, field=cfg.field, perturbation=cfg.perturbation, camera=cfg.camera,
                      sim=sim)  # the twin's own network and condensed model (nothing rendered)
     a = twin.network.current_matrix
