@@ -17,11 +17,12 @@ import numpy as np
 
 from metatwin.control.feasible import FeasibleSet, feasible_set
 from metatwin.control.measurement import Measure, truth_measure
-from metatwin.control.scenario import Scenario
+from metatwin.control.scenario import Scenario, sim_settings
 from metatwin.core.backend import Backend, Frame, Limits
 from metatwin.core.errors import ConfigError
 from metatwin.core.network import build_network
 from metatwin.core.samples import Sample, get_sample
+from metatwin.twin.mechanics import SimSpec
 
 BACKENDS = ("twin", "hil", "rig")
 
@@ -66,11 +67,8 @@ def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
                      sim=_sim(scn))
 
 
-def _sim(scn: Scenario) -> Any:
-    from metatwin.core.overrides import apply_overrides
-    from metatwin.twin.backend import SimSpec
-
-    return apply_overrides(SimSpec(), {k: str(v) for k, v in scn.sim}, source=f"{scn.path} [sim]")
+def _sim(scn: Scenario) -> SimSpec:
+    return sim_settings(scn.sim, f"{scn.path} [sim]")
 
 
 def check_backend(scn: Scenario, backend: str, rig_address: str = "") -> None:

@@ -20,7 +20,7 @@ line naming the file, the key, the bad value and what is allowed. The layout::
     [broyden]      max_evaluations, stop_fraction, trust_v, min_trust_v, min_step_v
     [camera]       overrides of metatwin.twin.cameras.CameraSpec (passed through, checked by the twin)
     [hil]          keyword options of metatwin.rig.hil.open_hil
-    [sim]          overrides of metatwin.twin.backend.SimSpec, e.g. model = "corot" (checked by the twin)
+    [sim]          overrides of metatwin.twin.mechanics.SimSpec, e.g. model = "corot" (checked here)
 """
 
 from __future__ import annotations
@@ -36,7 +36,9 @@ from metatwin.control.config import choice, literal, number, parse_section, set_
 from metatwin.control.experiment import ExperimentConfig
 from metatwin.control.targets import shape_names
 from metatwin.core.errors import ConfigError
+from metatwin.core.overrides import apply_overrides
 from metatwin.core.samples import PRESETS, get_sample
+from metatwin.twin.mechanics import SimSpec
 
 CONTROLLERS = ("model", "experiment", "hybrid", "broyden")
 
@@ -214,6 +216,7 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     if tgt.file:
         tgt = dataclasses.replace(tgt, file=str((path.parent / tgt.file) if not Path(tgt.file).is_absolute()
                                                else Path(tgt.file)))
+    sim_settings(passthrough["sim"], f"{path} [sim]")  # the model's name and the rest, checked now
     mdl: ModelConfig = sec["model"]
     if mdl.file and not Path(mdl.file).is_absolute():
         mdl = dataclasses.replace(mdl, file=str(path.parent / mdl.file))
@@ -222,3 +225,9 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
         sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
         passthrough["camera"], passthrough["hil"], passthrough["sim"],
     )
+
+
+def sim_settings(sim: tuple[tuple[str, Any], ...], source: str) -> SimSpec:
+    """The twin's :class:`~metatwin.twin.mechanics.SimSpec` from a scenario's ``[sim]`` table;
+    an unknown key, model or value is a one-line :class:`ConfigError` naming ``source``."""
+    return apply_overrides(SimSpec(), {k: str(v) for k, v in sim}, source=source)

@@ -100,12 +100,15 @@ def test_rig_backend_without_address_is_refused_before_anything_is_written(capsy
 
 
 def test_sim_table_selects_the_twin_model_and_bad_sim_keys_name_the_file(tmp_path):
-    from metatwin.control.plants import _sim
+    """The ``[sim]`` table is checked when the scenario is parsed: an unknown key, or a model
+    that is not registered (the error lists the registered ones)."""
+    from metatwin.control.scenario import sim_settings
 
     scn = load_scenario(BASE, {"sim.model": "corot", "sim.piece_mm": "1.5"})
-    sim = _sim(scn)
+    sim = sim_settings(scn.sim, "x")
     assert (sim.model, sim.piece_mm) == ("corot", 1.5)
     assert scn.to_dict()["sim"] == {"model": "corot", "piece_mm": 1.5}
-    bad = load_scenario(BASE, {"sim.bogus": "1"})
     with pytest.raises(ConfigError, match=r"4x4_baseline.toml \[sim\]: unknown key 'bogus'"):
-        _sim(bad)
+        load_scenario(BASE, {"sim.bogus": "1"})
+    with pytest.raises(ConfigError, match=r"\[sim\]: sim.model must be one of 'corot', 'superelement', got 'fem'"):
+        load_scenario(BASE, {"sim.model": "fem"})

@@ -25,50 +25,12 @@ from metatwin.core.network import build_network
 from metatwin.core.samples import Sample
 from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.cameras import CameraSpec, default_camera
+from metatwin.twin.mechanics import SimSpec
 from metatwin.twin.models.device import build_device
 from metatwin.twin.models.scene import add_scene
 from metatwin.twin.perturb import Perturbation
 from metatwin.twin.pose import RodPoser
-from metatwin.twin.statics.chord import ChordLaw
-from metatwin.twin.statics.pieces import PIECE_MM
-from metatwin.twin.statics.solver import TangentCache, build_reduced, solve_static
-
-
-@dataclass(frozen=True)
-class SimSpec:
-    """Simulation settings. ``ds_mm``: fine centre-line edge of the condensed rods; ``render_ds_mm``:
-    edge of the MuJoCo rods that are rendered; ``tol_mm``: steady-state criterion (largest Newton
-    update of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off;
-    ``chord_eps`` / ``chord_post_ratio``: the chord-stretch law (:mod:`metatwin.twin.statics.chord`; the
-    default ``inf`` is the exact chord stretch; ``0.0027`` / ``0.001`` is the softening law fitted to
-    the fine reference, see the README); ``model``: ``corot`` (the default: corotational pieces of
-    ``piece_mm`` arc length, geometrically exact, :mod:`metatwin.twin.statics.corot_solver`) or
-    ``superelement`` (two small-rotation superelements per segment: ~4x faster, too stiff at large
-    deflection; the only one with a time response). ``load_path``: where each settle starts:
-    ``warm`` (the default) from the last state, so the loads change from the last command to the
-    next; ``rest`` from the 0 V state every time, so the shape is a function of
-    the volts alone (the state reached by loading from rest, as an FEA run would). They differ
-    where the sample has several stable states (its serpentines' legs can twist either way; the
-    fine MuJoCo rods have them too, and which one they reach depends on the load path and on their
-    damping: README, "Load-path dependence"); ``rest`` costs a solve from the 0 V state per settle
-    (1.1-1.9 s median on the 4x4 over four bench runs, where the paths from 0 V cross bifurcations)."""
-
-    ds_mm: float = 0.05
-    render_ds_mm: float = 0.3
-    tol_mm: float = 1e-7
-    node_joint: str = "pin"
-    gravity: bool = True
-    chord_eps: float = float("inf")
-    chord_post_ratio: float = 1.0
-    model: str = "corot"
-    piece_mm: float = PIECE_MM
-    load_path: str = "warm"
-
-    def chord_law(self) -> ChordLaw:
-        try:
-            return ChordLaw(self.chord_eps, self.chord_post_ratio)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+from metatwin.twin.statics.solver import TangentCache
 
 
 @dataclass
@@ -92,24 +54,11 @@ class TwinBackend:
     def __post_init__(self) -> None:
         p = self.perturbation
         self.network = build_network(self.sample, cut=p.cut)
-        common: dict[str, Any] = {"cut": p.cut, "point_masses": p.point_masses, "node_joint": self.sim.node_joint,
-                  "ds_mm": self.sim.ds_mm, "gravity": self.sim.gravity}
-        if self.sim.model == "corot":
-            from metatwin.twin.statics import corot_solver  # (JAX and its compiled kernels: only for this model)
-
-            self.reduced: Any = corot_solver.build_corot(self.sample, self.field_spec, piece_mm=self.sim.piece_mm,
-                                                         **common)
-            self._solve: Any = corot_solver.solve_static
-        elif self.sim.model == "superelement":
-            self.reduced = build_reduced(self.sample, self.field_spec, chord_law=self.sim.chord_law(), **common)
-            self._solve = solve_static
-        else:
-            raise ConfigError(f"sim.model must be 'superelement' or 'corot', got {self.sim.model!r}")
-        if self.sim.load_path not in ("warm", "rest"):
-            raise ConfigError(f"sim.load_path must be 'warm' or 'rest', got {self.sim.load_path!r}")
+        self.mechanics = self.sim.mechanics
+        self.reduced: Any = self.mechanics.build(self.sample, self.field_spec, self.sim, p.cut, p.point_masses)
         zero = np.zeros(len(self.sample.beams))
         self._tangent = TangentCache()
-        self._q_ref = self._solve(self.reduced, zero, tol_mm=self.sim.tol_mm, cache=self._tangent).q
+        self._q_ref = self.mechanics.settle(self.reduced, zero, None, tol_mm=self.sim.tol_mm, cache=self._tangent).q
         self._q = self._q_ref.copy()
         self._z_zero: NDArray[np.float64] | None = None  # (K,) node heights the truth is measured from
         self._volts = np.zeros(self.sample.n_ports)
@@ -138,7 +87,7 @@ class TwinBackend:
         t0 = time.perf_counter()
         current = self.network.current_matrix @ np.asarray(volts, dtype=float)
         start = None if from_flat else self._q_ref if self.sim.load_path == "rest" else self._q
-        res = self._solve(self.reduced, current, start, tol_mm=self.sim.tol_mm, cache=self._tangent)
+        res = self.mechanics.settle(self.reduced, current, start, tol_mm=self.sim.tol_mm, cache=self._tangent)
         self._q, self._volts, self._current = res.q, np.asarray(volts, dtype=float), current
         self.last = SettleStats(res.iterations, time.perf_counter() - t0)
         return self.last

@@ -1,7 +1,7 @@
 """One place that turns ``--sample`` and ``--set key=value`` into the twin's frozen values.
 
 Keys are routed by prefix: ``field.*`` -> :class:`~metatwin.twin.actuation.field.FieldSpec`, ``camera.*``
--> :class:`~metatwin.twin.cameras.CameraSpec`, ``sim.*`` -> :class:`~metatwin.twin.backend.SimSpec`,
+-> :class:`~metatwin.twin.cameras.CameraSpec`, ``sim.*`` -> :class:`~metatwin.twin.mechanics.SimSpec`,
 ``perturbation.*`` -> :class:`~metatwin.twin.perturb.Perturbation`, everything else (``sample.*``,
 ``serpentine.*``, ``pi.*``, ``au.*``) -> the :class:`~metatwin.core.samples.Sample`.
 """
@@ -14,6 +14,7 @@ from metatwin.core.overrides import apply_overrides
 from metatwin.core.samples import Sample, get_sample
 from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.cameras import CameraSpec, camera_for
+from metatwin.twin.mechanics import SimSpec
 from metatwin.twin.perturb import Perturbation
 
 _ROUTED = ("field.", "camera.", "sim.", "perturbation.")
@@ -24,7 +25,7 @@ class TwinConfig:
     sample: Sample
     field: FieldSpec
     camera: CameraSpec
-    sim: object  # metatwin.twin.backend.SimSpec (imported lazily: it pulls in mujoco)
+    sim: SimSpec
     perturbation: Perturbation
 
 
@@ -34,7 +35,7 @@ def _strip(overrides: dict[str, str], prefix: str) -> dict[str, str]:
 
 def twin_config(sample_name: str, overrides: dict[str, str]) -> TwinConfig:
     """Resolve a preset and its overrides; unknown keys raise ConfigError listing valid ones."""
-    from metatwin.twin.backend import SimSpec
+    from metatwin.twin.mechanics import SimSpec
 
     sample = get_sample(sample_name)
     rest = {k: v for k, v in overrides.items() if not k.startswith(_ROUTED)}

@@ -83,6 +83,12 @@ def first_frequency_hz(red: Reduced, k0: sp.spmatrix) -> float:
     return float(np.sqrt(max(w2, 0.0)) / (2 * np.pi) * 1e3)  # rad/ms -> Hz
 
 
+def check_times(duration_ms: float, dt_ms: float) -> None:
+    """Refuse a response that is not ``0 < dt_ms <= duration_ms`` (ms) (:class:`ConfigError`)."""
+    if not (duration_ms > 0 and dt_ms > 0 and dt_ms <= duration_ms):
+        raise ConfigError(f"response: need 0 < dt_ms <= duration_ms, got dt {dt_ms}, duration {duration_ms}")
+
+
 def step_response(
     red: Reduced | CorotModel,
     current_from_ma: F64,
@@ -94,8 +100,7 @@ def step_response(
 ) -> Response:
     """Response to a step of beam currents (mA) from the equilibrium under ``current_from_ma``,
     on either fast model."""
-    if not (duration_ms > 0 and dt_ms > 0 and dt_ms <= duration_ms):
-        raise ConfigError(f"response: need 0 < dt_ms <= duration_ms, got dt {dt_ms}, duration {duration_ms}")
+    check_times(duration_ms, dt_ms)
     if not isinstance(red, Reduced):  # the twin's default, geometrically exact model
         from metatwin.twin.dynamics_corot import corot_step_response
 

@@ -123,13 +123,12 @@ def _settle(args: argparse.Namespace) -> int:
 
 def _response(args: argparse.Namespace) -> int:
     from metatwin.twin.backend import open_twin
-    from metatwin.twin.dynamics import Damping, step_response
+    from metatwin.twin.dynamics import Damping
 
     cfg = _config(args)
     volts = parse_volts(args.volts, cfg.sample.n_ports)
     before = parse_volts(args.from_volts, cfg.sample.n_ports)
     damping = Damping() if args.zeta is None else Damping(zeta=args.zeta)
-    # the twin's model (default corot: metatwin.twin.dynamics_corot; superelement: metatwin.twin.dynamics)
     sim = cfg.sim
     twin = open_twin(cfg.sample, field=cfg.field, perturbation=cfg.perturbation, camera=cfg.camera,
                      sim=sim)  # the twin's own network and condensed model (nothing rendered)
@@ -137,7 +136,8 @@ def _response(args: argparse.Namespace) -> int:
     for v in (before, volts):
         check_limits(v, twin.limits, a, cfg.sample.n_ports)
     t0 = time.perf_counter()
-    r = step_response(twin.reduced, a @ before, a @ volts, args.duration_ms, args.dt_ms, damping)
+    r = twin.mechanics.step_response(twin.reduced, a @ before, a @ volts, args.duration_ms, args.dt_ms, damping,
+                                     sim.tol_mm)
     out = {
         "sample": cfg.sample.name, "model": sim.model, "nodes": list(cfg.sample.node_names), "zeta": damping.zeta,
         "f1_hz": r.f1_hz, "rise90_ms": r.rise90_ms, "settle5_ms": r.settle5_ms,

@@ -1,0 +1,196 @@
+"""The twin's mechanics models behind one interface, and the registry that names them.
+
+A model turns a sample, its field and its perturbation into an assembled state (``build``), finds
+the static equilibrium under beam currents from a start (``settle``) and integrates the response
+to a step of the currents (``step_response``). Two are registered:
+
+- ``corot`` (the default): corotational pieces, geometrically exact in rotation
+  (:mod:`metatwin.twin.statics.corot_solver`, :mod:`metatwin.twin.dynamics_corot`);
+- ``superelement``: two small-rotation superelements per segment, faster and too stiff at large
+  deflection (:mod:`metatwin.twin.statics.solver`, :mod:`metatwin.twin.dynamics`).
+
+:class:`SimSpec` names the model by key; an unknown name is refused when the settings are parsed,
+listing the known ones. A new model joins with the :func:`register` decorator.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+
+from metatwin.core.errors import ConfigError
+from metatwin.core.samples import Sample
+from metatwin.twin.actuation.field import FieldSpec
+from metatwin.twin.statics.chord import ChordLaw
+from metatwin.twin.statics.pieces import PIECE_MM
+from metatwin.twin.statics.solver import StaticResult, TangentCache
+
+if TYPE_CHECKING:
+    from metatwin.twin.dynamics import Damping, Response
+
+__all__ = ["LOAD_PATHS", "Mechanics", "SimSpec", "get_model", "model_names", "register"]
+
+F64 = NDArray[np.float64]
+LOAD_PATHS = ("warm", "rest")
+
+
+class Mechanics(Protocol):
+    """A mechanics model of the sample's rods.
+
+    ``build`` assembles the model of ``sample`` in ``field_spec`` with the beams in ``cut`` open
+    and ``point_masses`` ((beam name, arc fraction, mg)) hung on it, by the settings ``sim``; the
+    result has ``node_dof`` ((K, 3) global dofs of the nodes' translations, mm) and ``n_dof``.
+    ``settle`` is its static equilibrium under ``beam_current_ma`` (mA, ``sample.beams`` order),
+    followed quasi-statically from the equilibrium ``q0`` (from flat when None), converged to
+    ``tol_mm``; ``cache`` keeps the last factorised tangent between calls. ``step_response`` is
+    the damped response to a step of beam currents from the equilibrium under
+    ``current_from_ma``, sampled every ``dt_ms`` for ``duration_ms`` (ms)."""
+
+    name: str
+
+    def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
+              point_masses: tuple[tuple[str, float, float], ...]) -> Any: ...
+
+    def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
+               cache: TangentCache | None) -> StaticResult: ...
+
+    def step_response(self, model: Any, current_from_ma: F64, current_to_ma: F64, duration_ms: float,
+                      dt_ms: float, damping: Damping, tol_mm: float) -> Response: ...
+
+
+_MODELS: dict[str, Mechanics] = {}
+M = TypeVar("M")
+
+
+def register(name: str) -> Callable[[type[M]], type[M]]:
+    """Class decorator: register an instance of the class as the mechanics model ``name``."""
+
+    def add(cls: type[M]) -> type[M]:
+        if name in _MODELS:
+            raise ValueError(f"mechanics model {name!r} is registered twice")
+        model = cls()
+        model.name = name  # type: ignore[attr-defined]
+        _MODELS[name] = model  # type: ignore[assignment]
+        return cls
+
+    return add
+
+
+def model_names() -> tuple[str, ...]:
+    """The registered model names, the default first."""
+    return tuple(_MODELS)
+
+
+def get_model(name: str) -> Mechanics:
+    """The registered model ``name``; an unknown name is a :class:`ConfigError` listing the known."""
+    try:
+        return _MODELS[name]
+    except KeyError:
+        known = ", ".join(f"'{n}'" for n in _MODELS)
+        raise ConfigError(f"sim.model must be one of {known}, got {name!r}") from None
+
+
+@dataclass(frozen=True)
+class SimSpec:
+    """Simulation settings. ``model``: the mechanics model's registered name (``corot``, the
+    default: corotational pieces of ``piece_mm`` arc length, geometrically exact; or
+    ``superelement``: two small-rotation superelements per segment, faster and too stiff at large
+    deflection). ``ds_mm``: fine centre-line edge of the condensed rods; ``render_ds_mm``: edge of
+    the MuJoCo rods that are rendered; ``tol_mm``: steady-state criterion (largest Newton update
+    of any node, mm); ``node_joint``: 'pin' or 'rigid' crossings; ``gravity``: on/off;
+    ``chord_eps`` / ``chord_post_ratio``: the superelements' chord-stretch law
+    (:mod:`metatwin.twin.statics.chord`; the default ``inf`` is the exact chord stretch).
+    ``load_path``: where each settle starts: ``warm`` (the default) from the last state, so the
+    loads change from the last command to the next; ``rest`` from the 0 V state every time, so
+    the shape is a function of the volts alone (the state reached by loading from rest, as an FEA
+    run would). They differ where the sample has several stable states (its serpentines' legs can
+    twist either way: docs/physics.md, "Load-path dependence"); ``rest`` costs a solve from the
+    0 V state per settle. Unknown models and load paths are refused here, when the settings are
+    parsed."""
+
+    ds_mm: float = 0.05
+    render_ds_mm: float = 0.3
+    tol_mm: float = 1e-7
+    node_joint: str = "pin"
+    gravity: bool = True
+    chord_eps: float = float("inf")
+    chord_post_ratio: float = 1.0
+    model: str = "corot"
+    piece_mm: float = PIECE_MM
+    load_path: str = "warm"
+
+    def __post_init__(self) -> None:
+        get_model(self.model)
+        if self.load_path not in LOAD_PATHS:
+            raise ConfigError(f"sim.load_path must be 'warm' or 'rest', got {self.load_path!r}")
+
+    def chord_law(self) -> ChordLaw:
+        try:
+            return ChordLaw(self.chord_eps, self.chord_post_ratio)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+
+    @property
+    def mechanics(self) -> Mechanics:
+        """The registered model this spec names."""
+        return get_model(self.model)
+
+
+@register("corot")
+class Corotational:
+    """Corotational pieces (:mod:`metatwin.twin.statics.corot_solver`); JAX and the compiled
+    kernels are imported only when this model is built."""
+
+    name: str
+
+    def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
+              point_masses: tuple[tuple[str, float, float], ...]) -> Any:
+        from metatwin.twin.statics import corot_solver
+
+        return corot_solver.build_corot(sample, field_spec, cut=cut, point_masses=point_masses,
+                                        node_joint=sim.node_joint, ds_mm=sim.ds_mm, piece_mm=sim.piece_mm,
+                                        gravity=sim.gravity)
+
+    def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
+               cache: TangentCache | None) -> StaticResult:
+        from metatwin.twin.statics import corot_solver
+
+        return corot_solver.solve_static(model, beam_current_ma, q0, tol_mm=tol_mm, cache=cache)
+
+    def step_response(self, model: Any, current_from_ma: F64, current_to_ma: F64, duration_ms: float,
+                      dt_ms: float, damping: Damping, tol_mm: float) -> Response:
+        from metatwin.twin.dynamics import check_times
+        from metatwin.twin.dynamics_corot import corot_step_response
+
+        check_times(duration_ms, dt_ms)
+        return corot_step_response(model, current_from_ma, current_to_ma, duration_ms, dt_ms, damping, tol_mm)
+
+
+@register("superelement")
+class Superelement:
+    """Small-rotation superelements (:mod:`metatwin.twin.statics.solver`)."""
+
+    name: str
+
+    def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
+              point_masses: tuple[tuple[str, float, float], ...]) -> Any:
+        from metatwin.twin.statics.solver import build_reduced
+
+        return build_reduced(sample, field_spec, cut=cut, point_masses=point_masses, node_joint=sim.node_joint,
+                             ds_mm=sim.ds_mm, gravity=sim.gravity, chord_law=sim.chord_law())
+
+    def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
+               cache: TangentCache | None) -> StaticResult:
+        from metatwin.twin.statics.solver import solve_static
+
+        return solve_static(model, beam_current_ma, q0, tol_mm=tol_mm, cache=cache)
+
+    def step_response(self, model: Any, current_from_ma: F64, current_to_ma: F64, duration_ms: float,
+                      dt_ms: float, damping: Damping, tol_mm: float) -> Response:
+        from metatwin.twin.dynamics import step_response
+
+        return step_response(model, current_from_ma, current_to_ma, duration_ms, dt_ms, damping, tol_mm)
