@@ -311,8 +311,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="beam current limit (mA)")
 
 
-def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None) -> int:
-    """Build the actuator from ``args`` and serve until SIGTERM/SIGINT/SIGHUP."""
+@dataclass(frozen=True)
+class ServerConfig:
+    """What ``metatwin rig serve`` serves: listen on ``bind`` (HOST:PORT, port 0: any free one),
+    drive the safe state after ``watchdog_ms`` (ms) of controller silence, on the PCA9685 chips of
+    I2C bus ``i2c_bus`` or emulated ones (``emulate``; ``state_file``: rewrite this JSON with the
+    emulated chips' state after every write), for ``sample`` (port count and current limits) with
+    the rig ``calibration`` TOML (None: the shipped file) and the drive ``limits``."""
+
+    bind: str = "127.0.0.1:8765"
+    watchdog_ms: float = 1000.0
+    emulate: bool = False
+    sample: str = "4x4"
+    calibration: str | None = None
+    state_file: str | None = None
+    i2c_bus: int = 1
+    limits: Limits = Limits()  # noqa: RUF009 (frozen dataclass)
+
+
+def config_from_args(args: argparse.Namespace) -> ServerConfig:
+    """The :class:`ServerConfig` of parsed :func:`add_arguments` flags."""
+    return ServerConfig(args.bind, args.watchdog_ms, args.emulate, args.sample, args.calibration, args.state_file,
+                        args.i2c_bus, Limits(args.min_volts, args.max_volts, args.max_current_ma))
+
+
+def serve(config: ServerConfig, announce: Callable[[str], None] | None = None) -> int:
+    """Build the actuator of ``config`` and serve until SIGTERM/SIGINT/SIGHUP; ``announce`` gets the
+    start-up lines (default: stdout). Returns the exit code (0)."""
     import smbus2
 
     from metatwin.core.errors import ConfigError
@@ -321,28 +346,28 @@ def run(args: argparse.Namespace, announce: Callable[[str], None] | None = None)
     from metatwin.rig.amplifier import load_config
     from metatwin.rig.emulator import EmulatedI2C
 
-    if not args.watchdog_ms > 0:
-        raise ConfigError(f"--watchdog-ms must be positive, got {args.watchdog_ms}")
-    limits = Limits(args.min_volts, args.max_volts, args.max_current_ma)
-    host, port = protocol.parse_host_port(args.bind)
-    sample = get_sample(args.sample)
+    if not config.watchdog_ms > 0:
+        raise ConfigError(f"--watchdog-ms must be positive, got {config.watchdog_ms}")
+    limits = config.limits
+    host, port = protocol.parse_host_port(config.bind)
+    sample = get_sample(config.sample)
     network = build_network(sample)
-    config = load_config(args.calibration)
-    chips = config.chips_for(sample.n_ports)
-    emulator = EmulatedI2C(chips) if args.emulate else None
-    if args.state_file is not None:
+    calibration = load_config(config.calibration)
+    chips = calibration.chips_for(sample.n_ports)
+    emulator = EmulatedI2C(chips) if config.emulate else None
+    if config.state_file is not None:
         if emulator is None:
             raise ConfigError("--state-file needs --emulate (it reports the emulated chips' state)")
-        emulator.on_change = _state_writer(Path(args.state_file))
+        emulator.on_change = _state_writer(Path(config.state_file))
     try:
-        bus = emulator.smbus() if emulator is not None else smbus2.SMBus(args.i2c_bus)
+        bus = emulator.smbus() if emulator is not None else smbus2.SMBus(config.i2c_bus)
     except OSError as exc:
-        raise DeviceError(f"cannot open /dev/i2c-{args.i2c_bus}: {exc.strerror}; use --emulate without "
+        raise DeviceError(f"cannot open /dev/i2c-{config.i2c_bus}: {exc.strerror}; use --emulate without "
                           "hardware") from None
     try:
-        with Actuator(bus, config, sample.n_ports, limits, network.current_matrix) as actuator:
+        with Actuator(bus, calibration, sample.n_ports, limits, network.current_matrix) as actuator:
             server = RigServer(actuator, sample_name=sample.name, port_names=sample.port_names,
-                               watchdog_s=args.watchdog_ms / 1e3,
+                               watchdog_s=config.watchdog_ms / 1e3,
                                outputs=emulator.output_counts if emulator is not None else None)
             asyncio.run(_main(server, host, port, announce or (lambda s: print(s, flush=True))))
     finally:
@@ -403,7 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     add_arguments(parser)
     args = parser.parse_args(argv)
     try:
-        return run(args)
+        return serve(config_from_args(args))
     except MetatwinError as exc:
         print(f"metatwin: error: {exc}", file=sys.stderr)
         return 2

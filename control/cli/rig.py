@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
 def _serve(args: argparse.Namespace) -> int:
     from metatwin.rig import server
 
-    return server.run(args)
+    return server.serve(server.config_from_args(args))
 
 
 def _status(args: argparse.Namespace) -> int:
