@@ -189,6 +189,6 @@ def test_rig_backend_resends_after_a_watchdog_trip(direct, tmp_path):
             assert srv.state()["outputs"] == SAFE
             frame = rig.capture()
             assert rig.resends == 1 and np.all(frame.volts == applied)
-            assert srv.state()["outputs"] == list(metatwin.rig.client.last_ack.counts) != SAFE
+            assert srv.state()["outputs"] == list(rig.client.last_ack.counts) != SAFE
             assert frame.left.shape[2] == 3 and frame.truth_dz_mm is None
         assert srv.state()["outputs"] == SAFE
