@@ -10,7 +10,7 @@ the change in shape to stand out of the measurement noise. At a bound the pair i
 
 Scaling: SLSQP's quasi-Newton Hessian starts as the identity, while this loss (fractions of L,
 squared) curves by only ~1e-3 per V^2, so unscaled SLSQP's first steps are ~1e-4 V and it creeps
-(on the twin's 4x4 it had not converged after 15 iterations). The loop therefore minimises
+(on the twin's 4x4 it has not converged after 15 iterations). The loop therefore minimises
 ``s f`` with ``s = 2 f(x0) / |grad f(x0)|^2`` measured at the start (the inverse curvature along
 the gradient of a quadratic whose minimum is 0), which costs no extra evaluation: the start's
 Jacobian is SLSQP's first. ``loss_scale`` fixes ``s`` instead. The stopping rule uses ``f``.

@@ -336,7 +336,7 @@ def test_error_report_nodes_surface_and_histogram():
     assert exact.max_abs_error == 0 and exact.surface_max_abs_error == 0
 
 
-def test_table_has_the_issue_columns():
+def test_table_has_the_run_summary_columns():
     row = {"controller": "model", "iterations": 1, "evaluations": 1, "max_abs_error": 0.0812,
            "rms_error": 0.03, "wall_s": 0.5}
     table = format_table([row])

@@ -103,9 +103,9 @@ def test_set_cuts_beams_by_name(capsys):
     assert max(abs(b["current_mA"]) for b in beams.values()) > 1.0
 
 
-def test_bench_twin_json_has_the_issues_keys(capsys):
+def test_bench_twin_json_has_its_named_keys(capsys):
     """``metatwin bench twin --json`` (here one drive per size: a smoke test, not a timing)
-    prints the issue's medians and says which kernels ran."""
+    prints the settle-time medians (``settle_warm_4x4_s``, ...) and says which kernels ran."""
     from metatwin.twin import bench
 
     assert bench.main(json_out=True, repeats=1) == 0

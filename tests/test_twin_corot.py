@@ -60,7 +60,7 @@ def test_small_load_limit_equals_the_linear_condensation(beam_model):
     tiny = 1e-4
     z = solve_static(red, cur * tiny).q[red.node_dof[k, 2]] / tiny
     assert z == pytest.approx(linear, rel=1e-4)
-    assert linear == pytest.approx(0.755, rel=0.01)  # mm per mA, the former linear superelements
+    assert linear == pytest.approx(0.755, rel=0.01)  # mm per mA, as the linear superelement condensation gives
 
 
 def test_lorentz_potential_does_the_work_of_the_follower_forces_on_the_current_wire(beam_model):

@@ -1,11 +1,11 @@
 """Every model of the mesh against the direct linear frame elements in the small-load limit
 (``twin/statics/linear_mesh.py``), and the MuJoCo rods' ribbon orientation.
 
-The MuJoCo reference's columns once stood on their edge: MuJoCo takes a rod's first material
-director from the body that holds it, and with the world's axes a rod along y gets it along z.
-On one beam (a row) nothing showed; on the 2x2 mesh the reference answered a drive with another
-pattern than the linear mesh (n0_0 -0.022 mm where it is 0.0001 mm at 0.01 V). These tests keep it
-from coming back.
+The ribbon orientation matters: MuJoCo takes a rod's first material director from the body that
+holds it, and with the world's axes a rod along y would get it along z, standing the reference's
+columns on their edge. On one beam (a row) that does not show; on the 2x2 mesh such a reference
+answers a drive with another pattern than the linear mesh (n0_0 -0.022 mm where it is 0.0001 mm
+at 0.01 V). These tests hold the rods to the ribbon's orientation.
 """
 
 import mujoco
@@ -76,9 +76,9 @@ def test_the_mujoco_mesh_approaches_the_linear_mesh_at_a_small_drive():
     at so small a load: n0_1 = 3.97, 6.13, 7.25, 7.78, 8.00e-3 mm after 10k ... 50k steps, and
     8.04e-3 after 120k (the linear mesh: 8.17e-3, 1.6% more), still moving by more than the 0.2 nm
     criterion, so the settle is not asked to converge; the creep is extrapolated over windows of
-    2000 steps (over 200-step windows the extrapolation overshot to 9.97e-3). With the columns on
-    edge (until commit 7be66d9), at 10 mV, the former serpentine answered n0_0 = -0.022 mm where the
-    linear mesh has 0.0001 mm (-0.29 of the linear mesh's largest height)."""
+    2000 steps (over 200-step windows the extrapolation overshoots to 9.97e-3). With the columns on
+    edge, at 10 mV, a serpentine of another layout answers n0_0 = -0.022 mm where the linear mesh
+    has 0.0001 mm (-0.29 of the linear mesh's largest height)."""
     s = get_sample("2x2-nonlinear")
     i = build_network(s).current_matrix @ (1e-3 * np.asarray(DRIVES_2X2[0]))
     ref = linear_node_dz_mm(s, i)

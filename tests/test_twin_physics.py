@@ -103,7 +103,7 @@ def test_magnet_field_centre_and_shift():
 
 
 def test_the_2x2_nonlinear_sample_stiffens_and_defeats_a_linear_fit():
-    """The issue's linearity check, on the default (corotational) model: u = C V fitted on random
+    """The linearity check, on the default (corotational) model: u = C V fitted on random
     drives leaves a clearly larger error on the 2x2 than on the 4x4 (2.0% of L, slow test below);
     the 2x2's response to one drive direction stiffens ~3x over the range."""
     from validation.fidelity import linearity, response_curve

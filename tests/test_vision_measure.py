@@ -218,8 +218,8 @@ def test_device_twin_frames_amid_the_rods() -> None:
 def test_a_second_consistent_pairing_is_ruled_out_by_tracking_on_the_2x2_twin(tmp_path) -> None:
     """On the 2x2 scenario's twin near flat, a left and a right match of different features can
     pair into a second consistent height 3.5 mm away, so the full-range search flags a node
-    'found twice' (on this serpentine every node of the flat frame; on the former one n1_1 or n1_0
-    in most frames of the scenario runs, where the experiment loop stalled at 6.2%). The loop's measure
+    'found twice' (on this serpentine every node of the flat frame; on a serpentine of another layout
+    n1_1 or n1_0 in most frames of a scenario run, which stalls the experiment loop at 6.2%). The loop's measure
     (``metatwin.control.measurement.vision_measure``) searches each node within track_mm of its last valid
     position and counts only pairings inside that range: every node is measured."""
     from pathlib import Path

@@ -1,4 +1,4 @@
-"""``metatwin bench twin``: medians of the twin models' settle times (this machine)."""
+"""``metatwin bench twin``: medians of the twin models' settle times (on the machine that runs it)."""
 
 from __future__ import annotations
 
@@ -95,8 +95,9 @@ def _mixed_kernel_ms(name: str, repeats: int = 30) -> float:
 
 
 def main(json_out: bool = False, repeats: int = 15) -> int:
-    """Medians of the default (corotational) model's settle times under the issue's names, and
-    the superelement model's under ``..._superelement`` (4x4: ``repeats`` drives, 8x8: a third)."""
+    """Medians of the default (corotational) model's settle times under the plain names
+    (``settle_warm_4x4_s``, ...), and the superelement model's under ``..._superelement``
+    (4x4: ``repeats`` drives, 8x8: a third)."""
     from metatwin.twin.statics import ckernel
     from metatwin.twin.statics.corot import kernel_kind
 

@@ -17,9 +17,9 @@ damped response comes to rest on an equilibrium of the statics.
 - Integration: Newmark's rule with a little numerical dissipation (``NEWMARK_GAMMA``); each step
   is solved by Newton's method with the statics' mixed-integration-point tangent (the piece
   stresses extrapolated linearly over the Newton update), and a step that Newton does not
-  solve is split in two. With the displacement tangent and one fixed step the steps did not
-  converge on this energy, which is far from quadratic beyond ~0.05 mm: that kept the
-  corotational model statics-only until session 10.
+  solve is split in two. With the displacement tangent and one fixed step the steps do not
+  converge on this energy, which is far from quadratic beyond ~0.05 mm: hence the mixed
+  tangent and the step splitting.
 
 Time in ms, lengths in mm, masses in mg (mg mm / ms^2 = mN).
 """
@@ -96,9 +96,9 @@ class _Stepper:
     (``J_e`` its local deformation's Jacobian at the current state, ``K_e`` its stiffness). That
     is Rayleigh damping that turns with the pieces: at small amplitude it is ``alpha M + beta K``,
     as for the superelements, but a rigid rotation of a piece is not damped. (Rayleigh damping
-    on the fixed starting tangent ``K0`` kept damping the legs' twist as in the flat state, where
-    it is stiff, after they had tilted, where it is soft: the 4x4's step response crept, 17.6%
-    short of the equilibrium after 150 ms.)
+    on the fixed starting tangent ``K0`` would keep damping the legs' twist as in the flat state,
+    where it is stiff, after they have tilted, where it is soft: the 4x4's step response would
+    creep, 17.6% short of the equilibrium after 150 ms.)
 
     Newton with the mixed tangent (and ``beta c_d J' K J`` for the damping, ``J`` frozen over
     the update) solves each step; a step whose updates grow, or that has not converged in

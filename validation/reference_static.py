@@ -74,7 +74,7 @@ from validation.reference import FineModel
 F64 = NDArray[np.float64]
 
 #: coordinates closer than this many vertices along a rod may share a force row (measured: 2, so
-#: two coordinates > 4 apart never do; tests/test_twin_reference_static.py)
+#: two coordinates > 4 apart never do; validation/tests/test_reference_static.py)
 REACH = 2
 #: central-difference step of the tangent (mm and rad)
 FD_STEP = 1e-6
@@ -665,7 +665,7 @@ def transfer(src: FineStatics, q: F64, dst: FineStatics) -> F64:
 # --- reference data ------------------------------------------------------------------------------
 
 #: the fine rods' default resolution for equilibria (mm): halving it changes the beam's answer by
-#: at most 1.2% up to 27.5 mA (the twin issue asks < 2%; validation/data/fine_static.json)
+#: at most 1.2% up to 27.5 mA (the requirement is < 2%; validation/data/fine_static.json)
 DEFAULT_DS_MM = 0.025
 #: the rod edge lengths of the static beam reference (mm), coarsest first, down to half the
 #: default: its load path is followed at the first, and every answer refined onto the others in

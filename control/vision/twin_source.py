@@ -29,7 +29,8 @@ def board_poses(
     """``n`` board poses (pos (3,) mm, quat (4,) w-x-y-z) fully inside both views.
 
     Centres over the sample (±30% of its size), 3–9 mm above it, tilted 8–30° about a random
-    in-plane axis and spun by any angle about the normal (which exercises the corner-order fix).
+    in-plane axis and spun by any angle about the normal (which exercises the corner reordering of
+    ``canonical_corners``).
     """
     b = board or BoardSpec()
     corners = _board_outline(b)

@@ -9,8 +9,8 @@ derivatives prune themselves away), and writes the graph as one C function of ve
 statements (GCC's vector extension, which clang reads too): each computes one scalar of the
 graph for WIDTH pieces at once (4 with AVX2, else 2), one piece a lane, and OpenMP loops over
 the blocks of pieces; the lanes round as scalar code would, so the width changes no bit. A
-C compiler turns it into code several times faster than XLA's here (``METATWIN_KERNEL=jax
-metatwin bench twin`` against ``metatwin bench twin``). The C is generated
+C compiler turns it into code several times faster than XLA's (compare ``METATWIN_KERNEL=jax
+metatwin bench twin`` with ``metatwin bench twin``). The C is generated
 from the JAX reference each time the reference changes (the cache key hashes the source), so
 there is no second implementation to keep in step; ``tests/test_twin_corot.py`` checks the
 compiled kernels against JAX.
@@ -506,7 +506,7 @@ def compile_piecewise(name: str, fn: Callable[..., Any], example: Sequence[Any],
             warnings.warn(f"ckernel: {cc} could not compile {name}; JAX computes it", stacklevel=2)
             return None
     # OpenMP threads that wait sleep rather than spin (libgomp reads this once, when it loads):
-    # spinning threads of several processes on a 2-core machine slowed every one of them
+    # spinning threads of several processes on a 2-core machine slow every one of them down
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         lib = ctypes.CDLL(lib_path)

@@ -236,7 +236,7 @@ _frames_all = jax.jit(local_frames)
 
 # ---------------------------------------------------------------------------------------------
 # the batched functions: compiled C kernels of the per-piece functions above where a C compiler
-# is found (``metatwin.twin.statics.ckernel``: generated from this JAX code, several times faster than XLA here),
+# is found (``metatwin.twin.statics.ckernel``: generated from this JAX code, several times faster than XLA),
 # else JAX itself (``METATWIN_KERNEL=jax`` forces JAX)
 
 F64 = NDArray[np.float64]

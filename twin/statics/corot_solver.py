@@ -123,8 +123,8 @@ class Assembler(SuperelementAssembler):
             np.float64)
 
     def terms(self, qg: NDArray[np.float64], exact: bool = True) -> tuple[float, NDArray[np.float64], sp.csc_matrix]:
-        """Energy, gradient (n_dof,) and exact Hessian (n_dof, n_dof) at ``qg`` (``exact`` is kept
-        for callers of the former model; the Hessian is always exact)."""
+        """Energy, gradient (n_dof,) and exact Hessian (n_dof, n_dof) at ``qg`` (``exact`` matches
+        the superelement assembler's signature; the Hessian is always exact)."""
         qe = self.gather(qg)
         energy_e, grad_e, hess_e = corot.terms(qe, self.data)
         n = self.red.n_dof
@@ -409,8 +409,8 @@ def _mixed_energy(asm: Assembler, e_trial: float, trial: NDArray[np.float64], d:
 
 
 #: the largest part of a step's deformation change that its linearisation may miss for the mixed
-#: energy to judge the step (a step of several rad once passed on it and sent a 4x4 descent far
-#: uphill in the true energy before it came back)
+#: energy to judge the step (without the bound a step of several rad can pass on it and send a
+#: 4x4 descent far uphill in the true energy before it comes back)
 MISS_RATIO = 0.1
 
 

@@ -1,5 +1,5 @@
 """The twin's two models (the default corotational one, and the superelements) against the fine
-MuJoCo reference (``twin/reference.py``).
+MuJoCo reference (``validation/reference.py``).
 
 The reference results are data (``validation/data/fine_reference*.json``), made by
 ``python -m validation.reference --out validation/data/fine_reference.json`` (single beams) and
@@ -13,11 +13,11 @@ What holds, and what does not (README, "Where they disagree"): in the small-sign
 superelement model matches the finest reference within a few %; at large deflection (≥ 5 mA on
 one beam) it is much too stiff, while the corotational model follows the fine beam and comes
 within 5% of the fine 2x2 mesh on its three cases (3.6-4.9%; 4.7% and 5.7% at the load-path
-checks' two random drives). The 5% criteria of the twin issue that do not hold are kept as strict xfails,
+checks' two random drives). The 5% fidelity criteria that do not hold are kept as strict xfails,
 so that the day a model meets them the suite says so. Those misses are against this data, the time-stepped
-rods at ds 0.1 mm (4% stiff on the 2x2, made before the rest-shape fix of session 12); against the
+rods at ds 0.1 mm (4% stiff on the 2x2; made from rods built without ``straighten_slight_bends``); against the
 mesh-converged static rods, on stable load paths, the corotational 2x2 is within 1% on all three cases
-(0.21-0.61%) and at all nine ends of the load-path checks (0.13-0.87%) (tests/test_twin_reference_static.py).
+(0.21-0.61%) and at all nine ends of the load-path checks (0.13-0.87%) (validation/tests/test_reference_static.py).
 """
 
 import functools
@@ -238,7 +238,7 @@ def test_stored_corotational_path_answers_are_the_code_s():
                                        "from the 0 V state and 19% via the random drive at W0 = S0 = 3 V, and 5.3% "
                                        "via random drive 2 at the taut 2 V drive (README, Load-path dependence)")
 def test_corotational_2x2_ends_where_the_damped_fine_rods_do_along_every_load_path():
-    """The issue's 5%, on the paths of the load-path checks: the corotational model's warm settles
+    """The 5% tolerance, on the paths of the load-path checks: the corotational model's warm settles
     against the damped fine rods at each path's end."""
     for ref in _paths_data():
         fine, corot = _ends(ref, "fine"), _ends(ref, "corot")

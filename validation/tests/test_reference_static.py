@@ -1,9 +1,9 @@
-"""The fine reference's static solver (``twin/reference_static.py``): Newton on MuJoCo's own rod
+"""The fine reference's static solver (``validation/reference_static.py``): Newton on MuJoCo's own rod
 forces. Its tangent is held to dense finite differences (every coupling inside the pattern), its
 answers to zero residual, stability and path independence, and the stored refinement study
 (``validation/data/fine_static.json``, made by ``python -m validation.reference_static --out ...``) to the
-twin issue's "mesh refinement changes the fine serpentine result by < 2% at the default
-resolution" and the fast model's 5%.
+requirement "mesh refinement changes the fine serpentine result by < 2% at the default
+resolution" and to the fast model's 5% tolerance.
 """
 
 import json
@@ -102,7 +102,7 @@ def _static_beam() -> dict[float, dict[float, float]]:
 
 
 def test_the_fine_beam_refines_by_less_than_2_percent_at_the_default_resolution():
-    """The twin issue's "mesh refinement changes the fine serpentine result by < 2% at the default
+    """The requirement "mesh refinement changes the fine serpentine result by < 2% at the default
     resolution": the static solve at ds 0.025 mm against 0.0125 mm, at every current (README:
     FIGURE), and the refinement converges: each halving of ds changes the answer by less than
     0.6x the change of the one before, always in the same sense (the coarser rods are stiffer)."""
@@ -120,7 +120,7 @@ def test_the_fine_beam_refines_by_less_than_2_percent_at_the_default_resolution(
 def test_the_corotational_beam_meets_the_converged_fine_rods():
     """Two independent discretisations meet: the corotational model with 0.175 mm pieces and
     MuJoCo's rods at ds 0.0125 mm within 0.5% at every current (0.15%); with the default 0.7 mm
-    pieces within the issue's 5% (4.7% at 27.5 mA, README)."""
+    pieces within the 5% tolerance (4.7% at 27.5 mA, README)."""
     from metatwin.twin.statics.corot_solver import PIECE_MM
     from validation.fidelity import fast_beam
 
@@ -158,7 +158,7 @@ def test_the_static_2x2_agrees_with_the_time_stepped_one_and_the_corotational_mo
     """The 2x2 mesh at ds 0.1 mm (gravity on, from the 0 V state, the static paths on stable
     states): the static solve and the stored time-stepped settle
     (validation/data/fine_reference_2x2.json) within 1.5% of the case's largest displacement
-    (0.96-1.22%), and the corotational model within the issue's 5% of the static answer
+    (0.96-1.22%), and the corotational model within the 5% tolerance of the static answer
     (3.7-4.3%; README, The 2x2 mesh)."""
     from metatwin.twin.statics.corot_solver import PIECE_MM
     from validation.fidelity import fast_mesh
@@ -248,11 +248,12 @@ def test_a_coarse_answer_refined_is_the_finer_rods_own_answer(current_ma):
 @pytest.mark.parametrize(("sample_name", "ds_mm", "chains"), [("2x2-nonlinear", 0.025, None),
                                                               ("1x8-beams", 0.0125, ("row3",))])
 def test_the_fine_rods_rest_shape_is_at_rest_at_fine_resolutions(sample_name, ds_mm, chains):
-    """Unloaded and weightless, the compiled rods feel no force in their rest shape. Until
-    session 12 they did at fine resolutions (1.8 mN at ds 0.025 mm on the 2x2, 1.6 mN at 0.0125 mm
-    on the beam, 10 mN at 0.0125 mm on the 2x2): the vertex where a straight piece begins just
-    past an arc's end was bent by less than MuJoCo's 1e-4 rad, which MuJoCo takes for straight
-    (and the 24-chord arc polygon and the MJCF's 6 decimals added more such vertices)."""
+    """Unloaded and weightless, the compiled rods feel no force in their rest shape. Without
+    ``straighten_slight_bends`` they would at fine resolutions (1.8 mN at ds 0.025 mm on the 2x2,
+    1.6 mN at 0.0125 mm on the beam, 10 mN at 0.0125 mm on the 2x2): the vertex where a straight
+    piece begins just past an arc's end can be bent by less than MuJoCo's 1e-4 rad, which MuJoCo
+    takes for straight (and the 24-chord arc polygon and the MJCF's 6 decimals add more such
+    vertices)."""
     s = get_sample(sample_name)
     st = FineStatics(FineModel(s, FieldSpec(), FineSettings(ds_mm=ds_mm, mass_scale=1.0), only_chains=chains))
     r, c = st.residual(st.q_rest, np.zeros(st.ne), np.zeros(len(s.beams)), weight=0.0)
@@ -294,8 +295,8 @@ def test_the_fine_2x2_refines_by_less_than_2_percent_at_the_default_resolution()
     """The 2x2's three cases (paths from the 0 V state at ds 0.1 mm, refined to 0.0125 mm): every
     answer converged and stable, each halving of ds changes the node heights by less than 0.6x the
     change before, and ds 0.025 -> 0.0125 mm by less than 2% of the largest displacement (README:
-    0.27-0.30%). The paths to the two symmetric drives each left an unstable branch once (without
-    that they ended in saddles), the third did not need to; no refinement needed a descent."""
+    0.27-0.30%). The paths to the two symmetric drives each leave an unstable branch once (without
+    that they end in saddles), the third does not need to; no refinement needs a descent."""
     mesh = _static_mesh("cases")
     ds = sorted(mesh, reverse=True)
     assert DEFAULT_DS_MM in ds and DEFAULT_DS_MM / 2 in ds
@@ -312,7 +313,7 @@ def test_the_fine_2x2_refines_by_less_than_2_percent_at_the_default_resolution()
 
 
 def test_the_corotational_2x2_is_within_1_percent_of_the_converged_fine_rods():
-    """The twin issue's 5% on the 2x2, against the mesh-converged fine rods (ds 0.0125 mm) in
+    """The 5% tolerance on the 2x2, against the mesh-converged fine rods (ds 0.0125 mm) in
     the stable states of their load paths: the corotational model (0.7 mm pieces) within
     0.21-0.61% of the largest displacement on all three cases (README); against the same rods at
     ds 0.1 mm it is 3.7-4.3% (their mesh error)."""
