@@ -47,6 +47,7 @@ def test_reference_twin_has_no_perturbation_and_the_plant_has_it(monkeypatch):
     assert ref["field"].tesla == plant["field"].tesla
 
 
+@pytest.mark.slow  # ~60 s: the 4x4's coupling model is identified on the twin first
 def test_broyden_corrects_the_magnet_shift_within_ten_evaluations(tmp_path):
     rows = run_truth("4x4_magnet_shift", tmp_path, controllers='["model", "broyden"]')
     model, bro = rows["model"], rows["broyden"]

@@ -73,23 +73,12 @@ def build_corot(
     pm = point_mass_indices(sample, point_masses)
     pcs = build_pieces(sample, field_spec, ds_mm, piece_mm, tuple(pm), gravity)
     num = DofNumbering(sample, node_joint)
-    new, point_dofs, node_t = num.new, num.point_dofs, num.node_t
     dofs: list[list[int]] = []
     for bi, seg in enumerate(sample.beams):
-        mine = [k for k, pc in enumerate(pcs.pieces) if pc.beam == bi]
-        m = len(mine)
-        ends = [point_dofs(seg.start, seg.axis)]
-        ends += [new(6) for _ in range(1, m)]
-        ends.append(point_dofs(seg.end, seg.axis))
-        split = new(6) if seg.name in cut else None  # the cut opens the middle junction
-        for j in range(m):
-            a, b = ends[j], ends[j + 1]
-            if split is not None and j == m // 2:
-                a = split
-            dofs.append(a + b)
+        dofs += num.chain(seg, sum(1 for pc in pcs.pieces if pc.beam == bi), seg.name in cut)
     dof = np.array(dofs, dtype=np.int64)
     n_dof = num.count
-    return CorotModel(sample, pcs, dof, n_dof, np.array([node_t[n] for n in sample.node_names]), pcs.beam_of)
+    return CorotModel(sample, pcs, dof, n_dof, np.array([num.node_t[n] for n in sample.node_names]), pcs.beam_of)
 
 
 def element_loads(red: CorotModel, beam_current_ma: NDArray[np.float64]) -> dict[str, NDArray[np.float64]]:

@@ -26,7 +26,7 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from metatwin.core.errors import ConfigError, DeviceError
-from metatwin.core.samples import Sample
+from metatwin.core.samples import Beam, Sample
 from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.statics.chord import ChordLaw, phi
 from metatwin.twin.statics.superelement import Half, build_halves
@@ -92,6 +92,21 @@ class DofNumbering:
             return self.node_t[name] + self.node_r[(name, axis)]
         return [-1] * 6
 
+    def chain(self, beam: Beam, n_elements: int, cut: bool) -> list[list[int]]:
+        """The dof rows (12 each: start end + far end) of ``n_elements`` elements in a chain along
+        ``beam``: its ends on the beam's nodes (or clamped ports), 6 new dofs at every junction in
+        between; a ``cut`` beam opens its middle junction (the far half gets 6 dofs of its own).
+        Both mechanics models number their beams this way."""
+        ends = [self.point_dofs(beam.start, beam.axis)]
+        ends += [self.new(6) for _ in range(1, n_elements)]
+        ends.append(self.point_dofs(beam.end, beam.axis))
+        split = self.new(6) if cut else None
+        rows = []
+        for j in range(n_elements):
+            a = split if split is not None and j == n_elements // 2 else ends[j]
+            rows.append(a + ends[j + 1])
+        return rows
+
 
 def build_reduced(
     sample: Sample,
@@ -108,20 +123,17 @@ def build_reduced(
     pm = point_mass_indices(sample, point_masses)
     pairs = build_halves(sample, field_spec, ds_mm, tuple(pm), gravity)
     num = DofNumbering(sample, node_joint)
-    new, point_dofs, node_t = num.new, num.point_dofs, num.node_t
     halves: list[Half] = []
     dofs: list[list[int]] = []
     for seg, (ha, hb) in zip(sample.beams, pairs, strict=True):
-        mid_a = new(6)
-        mid_b = new(6) if seg.name in cut else mid_a
         halves += [ha, hb]
-        dofs += [point_dofs(seg.start, seg.axis) + mid_a, mid_b + point_dofs(seg.end, seg.axis)]
+        dofs += num.chain(seg, 2, seg.name in cut)
     dof = np.array(dofs, dtype=np.int64)
     beam_of = np.array([h.beam for h in halves], dtype=np.int64)
     n_dof = num.count
     mass = _assemble_matrix(dof, np.stack([h.mass for h in halves]), n_dof)
     red = Reduced(
-        sample, tuple(halves), dof, n_dof, np.array([node_t[n] for n in sample.node_names]),
+        sample, tuple(halves), dof, n_dof, np.array([num.node_t[n] for n in sample.node_names]),
         np.stack([h.k for h in halves]), np.stack([h.chord for h in halves]),
         np.stack([h.load_per_ma for h in halves]), np.stack([h.load_const for h in halves]), beam_of, mass,
         chord_law or ChordLaw(),

@@ -211,6 +211,7 @@ def _beam_statics(ds_mm: float) -> FineStatics:
     return FineStatics(FineModel(get_sample("1x8-beams"), FieldSpec(), settings, only_chains=("row3",)))
 
 
+@pytest.mark.slow  # ~12 s: a 2x2 with a cut beam at ds 0.1 mm, solved twice
 def test_a_state_transferred_to_the_same_resolution_is_the_same_state():
     """``transfer`` between two models of one resolution gives back every coordinate (the
     edge rotations it interpolates reproduce the edges they came from), on a 2x2 with a cut beam
@@ -226,7 +227,7 @@ def test_a_state_transferred_to_the_same_resolution_is_the_same_state():
     assert np.abs(transfer(a, r.q, b) - r.q).max() < 1e-9
 
 
-@pytest.mark.parametrize("current_ma", [0.5, 27.5])
+@pytest.mark.parametrize("current_ma", [0.5, pytest.param(27.5, marks=pytest.mark.slow)])
 def test_a_coarse_answer_refined_is_the_finer_rods_own_answer(current_ma):
     """Nested refinement: a beam's equilibrium at ds 0.4 mm carried onto the ds 0.2 mm rods and
     solved there (``solve_near``: relaxation, then a homotopy) is the equilibrium that the 0.2 mm
