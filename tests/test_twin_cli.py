@@ -110,8 +110,10 @@ def test_bench_twin_json_has_its_named_keys(capsys):
 
     assert bench.main(json_out=True, repeats=1) == 0
     out = json.loads(capsys.readouterr().out)
-    for key in ("settle_warm_4x4_s", "settle_flat_4x4_s", "ratio_8x8_over_4x4"):
+    for key in ("settle_warm_4x4_s", "settle_flat_4x4_s", "ratio_8x8_over_4x4", "settle_jump_4x4_s",
+                "settle_jump_8x8_s"):
         assert out[key] > 0, key
+    assert out["settle_failures"] == 0
     assert out["model"] == "corot" and out["kernel"] in ("c", "jax") and out["kernel_lanes"] in (0, 2, 4)
 
 

@@ -35,8 +35,13 @@ from metatwin.twin.statics.solver import TangentCache
 
 @dataclass
 class SettleStats:
+    """The last settle: Newton ``iterations``, ``wall_s`` (s) and how the state was reached
+    (``settled_by``: ``path``, ``snap``, ``descent`` or ``dynamics``, see
+    :class:`~metatwin.twin.statics.solver.StaticResult`)."""
+
     iterations: int = 0
     wall_s: float = 0.0
+    settled_by: str = "path"
 
 
 @dataclass
@@ -89,7 +94,7 @@ class TwinBackend:
         start = None if from_flat else self._q_ref if self.sim.load_path == "rest" else self._q
         res = self.mechanics.settle(self.reduced, current, start, tol_mm=self.sim.tol_mm, cache=self._tangent)
         self._q, self._volts, self._current = res.q, np.asarray(volts, dtype=float), current
-        self.last = SettleStats(res.iterations, time.perf_counter() - t0)
+        self.last = SettleStats(res.iterations, time.perf_counter() - t0, res.settled_by)
         return self.last
 
     def capture(self) -> Frame:

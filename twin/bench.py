@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from metatwin.core.figures import emit_figures
-from metatwin.core.network import build_network
+from metatwin.core.network import build_network, random_drive
 from metatwin.core.samples import get_sample
 from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.statics.solver import TangentCache, build_reduced
@@ -56,7 +56,6 @@ def _rest_times(name: str, repeats: int, seed: int = 1) -> float:
     """Median time (s) of the corotational settle that ``sim.load_path = "rest"`` makes for every
     command: from the 0 V state to a random drive at the limits (its own random drives, so that
     the other figures' drives stay the ones they were)."""
-    from metatwin.core.network import random_drive
     from metatwin.twin.statics import corot_solver
 
     sample = get_sample(name)
@@ -73,10 +72,40 @@ def _rest_times(name: str, repeats: int, seed: int = 1) -> float:
     return statistics.median(times)
 
 
+def _jump_times(name: str, repeats: int, seed: int = 2) -> tuple[float, float, int, dict[str, int]]:
+    """Large changes on the twin's default model: settles from one random feasible drive to the
+    next (each from the last state, as a twin backend makes them; the first from the 0 V state),
+    ``repeats`` of them. Median and largest time (s), the settles that found no stable state (the
+    failures; each is a bug), and how the states were reached (``settled_by`` counts)."""
+    from metatwin.core.errors import DeviceError
+    from metatwin.twin.mechanics import SimSpec, get_model
+
+    sample = get_sample(name)
+    model = get_model("corot")
+    red = model.build(sample, FieldSpec(), SimSpec(), (), ())
+    a = build_network(sample).current_matrix
+    cache = TangentCache()
+    q = model.settle(red, np.zeros(len(sample.beams)), None, tol_mm=1e-7, cache=cache).q
+    rng = np.random.default_rng(seed)
+    times, failures, how = [], 0, {"path": 0, "snap": 0, "descent": 0, "dynamics": 0}
+    for _ in range(repeats):
+        i = a @ random_drive(rng, a)
+        t0 = time.perf_counter()
+        try:
+            res = model.settle(red, i, q, tol_mm=1e-7, cache=cache)
+        except DeviceError:
+            failures += 1
+            continue
+        times.append(time.perf_counter() - t0)
+        q = res.q
+        how[res.settled_by] += 1
+    return (statistics.median(times) if times else float("nan"), max(times, default=float("nan")), failures,
+            how)
+
+
 def _mixed_kernel_ms(name: str, repeats: int = 30) -> float:
     """Median time (ms) of one evaluation of every piece's mixed terms (``corot.mixed_terms``:
     the compiled kernel, or JAX) at a settled random drive of ``name``."""
-    from metatwin.core.network import random_drive
     from metatwin.twin.statics import corot, corot_solver
 
     sample = get_sample(name)
@@ -96,14 +125,18 @@ def _mixed_kernel_ms(name: str, repeats: int = 30) -> float:
 
 def main(json_out: bool = False, repeats: int = 15) -> int:
     """Medians of the default (corotational) model's settle times under the plain names
-    (``settle_warm_4x4_s``, ...), and the superelement model's under ``..._superelement``
-    (4x4: ``repeats`` drives, 8x8: a third)."""
+    (``settle_warm_4x4_s``: after a small change, ``settle_flat_4x4_s``: from flat,
+    ``settle_jump_4x4_s``: from one random feasible drive to another, ``settle_failures``: the
+    jumps that found no stable state, ...), and the superelement model's under
+    ``..._superelement`` (4x4: ``repeats`` drives, 8x8: a third)."""
     from metatwin.twin.statics import ckernel
     from metatwin.twin.statics.corot import kernel_kind
 
     rng = np.random.default_rng(0)
     f4, w4, its = _times("4x4", repeats, rng, corot=True)
     f8, w8, _ = _times("8x8", max(3, repeats // 3), rng, corot=True)
+    j4, j4max, fail4, how4 = _jump_times("4x4", repeats)
+    j8, _, fail8, _ = _jump_times("8x8", max(1, repeats // 3))
     f4s, w4s, _ = _times("4x4", repeats, rng)
     f8s, w8s, _ = _times("8x8", max(5, repeats // 3), rng)
     out: dict[str, Any] = {
@@ -118,6 +151,11 @@ def main(json_out: bool = False, repeats: int = 15) -> int:
         "ratio_8x8_over_4x4": w8 / w4,
         "ratio_8x8_over_4x4_flat": f8 / f4,
         "settle_rest_4x4_s": _rest_times("4x4", max(3, repeats // 3)),
+        "settle_jump_4x4_s": j4,
+        "settle_jump_4x4_max_s": j4max,
+        "settle_jump_8x8_s": j8,
+        "settle_jump_4x4_settled_by": how4,
+        "settle_failures": fail4 + fail8,
         "newton_iterations_warm_4x4_min": min(its["warm"]),
         "newton_iterations_warm_4x4_max": max(its["warm"]),
         "newton_iterations_flat_4x4_min": min(its["flat"]),

@@ -219,3 +219,53 @@ def corot_step_response(red: CorotModel, current_from_ma: F64, current_to_ma: F6
     j = int(np.argmax(np.abs(final)))
     fj = float(final[j])
     return Response(t, out, final, f1, rise_time_ms(t, out[:, j], fj), settle_time_ms(t, out[:, j], fj))
+
+
+#: the damped dynamics of a step is at rest once no translation moves faster than this (mm/ms,
+#: i.e. 10 um/s: a thousandth of the stereo resolution per frame at 30 fps) ...
+REST_MM_PER_MS = 1e-5
+#: ... within this much device time (ms); the time step (ms) of that integration
+REST_MAX_MS = 2000.0
+REST_DT_MS = 0.5
+
+
+def rest_after_step(red: CorotModel, q0: F64, current_to_ma: F64, damping: Damping = Damping(),  # noqa: B008
+                    dt_ms: float = REST_DT_MS, max_ms: float = REST_MAX_MS,
+                    tol_mm: float = 1e-7) -> tuple[F64, float, int]:
+    """Where the sample comes to rest after its beam currents step to ``current_to_ma`` from the
+    state ``q0`` (at rest): the damped dynamics of the step (:class:`_Stepper`, lumped mass,
+    Rayleigh damping with the ratio ``damping.zeta`` at the first mode of the unloaded flat
+    sample, a stable reference every sample has), integrated every ``dt_ms`` until no translation
+    moves faster than REST_MM_PER_MS. Returns the state at rest (not yet polished to an
+    equilibrium), the device time it took (ms) and the Newton iterations spent; a
+    :class:`DeviceError` when it is still moving after ``max_ms``.
+
+    This is what the device does when its volts jump, and the twin's answer where the
+    quasi-static path from ``q0`` cannot be followed (:meth:`metatwin.twin.mechanics.Corotational.settle`)."""
+    zero = np.zeros(len(red.sample.beams))
+    asm0 = Assembler(red, element_loads(red, zero))
+    _, _, k_flat = asm0.terms(np.zeros(red.n_dof))
+    mass = lumped_mass_mg(red)
+    alpha, beta = rayleigh(damping, 2 * np.pi * first_frequency_hz(asm0, k_flat, mass) * 1e-3)
+    asm = Assembler(red, element_loads(red, np.asarray(current_to_ma, dtype=float)))
+    stepper = _Stepper(asm, mass, alpha, beta, tol_mm)
+    grad0 = asm.gradient(q0)
+    a0 = np.where(mass > 0, -grad0 / np.where(mass > 0, mass, 1.0), 0.0)
+    state = _State(np.array(q0, dtype=float), np.zeros(red.n_dof), a0, corot_solver._stress(asm.data, asm.gather(q0)))
+    moving = mass > 0
+    t = 0.0
+    while t < max_ms:
+        parts = 1
+        while True:
+            s: _State | None = state
+            for _ in range(parts):
+                s = stepper.step(s, dt_ms / parts) if s is not None else None
+            if s is not None:
+                break
+            parts *= 2
+            if parts > MAX_SPLIT:
+                raise DeviceError(f"settle: no converged time step of the step's dynamics at t = {t:.1f} ms")
+        state, t = s, t + dt_ms
+        if float(np.abs(state.v[moving]).max()) < REST_MM_PER_MS:
+            return state.q, t, stepper.iterations
+    raise DeviceError(f"settle: the step's damped dynamics still move after {max_ms:.0f} ms of device time")

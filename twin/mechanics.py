@@ -157,9 +157,32 @@ class Corotational:
 
     def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
                cache: TangentCache | None) -> StaticResult:
+        """The quasi-static path from ``q0`` (:func:`~metatwin.twin.statics.corot_solver.solve_static`).
+        Where it cannot be followed (a path that stalls, a snap-through whose descent finds no
+        stable state), the step relaxes as a damped sample does when its volts jump: first by
+        the overdamped relaxation of the step, an energy descent under the new loads from ``q0``
+        (:func:`~metatwin.twin.statics.corot_solver.relax_step`, ``settled_by = "descent"``),
+        and where that too stalls by the damped dynamics of the step to rest
+        (:func:`~metatwin.twin.dynamics_corot.rest_after_step`, ``settled_by = "dynamics"``),
+        polished to the stable equilibrium there. The sample always ends somewhere."""
+        import dataclasses
+
+        from metatwin.core.errors import DeviceError
+        from metatwin.twin.dynamics_corot import rest_after_step
         from metatwin.twin.statics import corot_solver
 
-        return corot_solver.solve_static(model, beam_current_ma, q0, tol_mm=tol_mm, cache=cache)
+        try:
+            return corot_solver.solve_static(model, beam_current_ma, q0, tol_mm=tol_mm, cache=cache)
+        except DeviceError:
+            pass
+        start = np.zeros(model.n_dof) if q0 is None else q0
+        try:
+            return corot_solver.relax_step(model, beam_current_ma, start, tol_mm=tol_mm, cache=cache)
+        except DeviceError:
+            pass
+        rest, _, used = rest_after_step(model, start, beam_current_ma, tol_mm=tol_mm)
+        end = corot_solver.solve_static(model, beam_current_ma, rest, tol_mm=tol_mm, cache=cache)
+        return dataclasses.replace(end, iterations=end.iterations + used, settled_by="dynamics")
 
     def step_response(self, model: Any, current_from_ma: F64, current_to_ma: F64, duration_ms: float,
                       dt_ms: float, damping: Damping, tol_mm: float) -> Response:

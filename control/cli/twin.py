@@ -111,12 +111,15 @@ def _settle(args: argparse.Namespace) -> int:
         "max_current_mA": sol.max_current_ma,
         "max_current_ma": sol.max_current_ma,
         "steps": stats.iterations,
+        "settled_by": stats.settled_by,
         "wall_s": stats.wall_s,
         "build_s": build_s,
     }
     lines = [f"{n}  {z:+.4f} mm" for n, z in zip(cfg.sample.node_names, dz, strict=True)]
+    how = {"path": "", "snap": ", snapped through a limit point", "descent": ", by the step's overdamped relaxation",
+           "dynamics": ", by the damped dynamics of the step"}.get(stats.settled_by, "")
     lines.append(f"max current {sol.max_current_ma:.3f} mA; {stats.iterations} Newton steps in "
-                 f"{stats.wall_s * 1e3:.1f} ms (model built in {build_s:.2f} s)")
+                 f"{stats.wall_s * 1e3:.1f} ms{how} (model built in {build_s:.2f} s)")
     _emit(args, out, lines)
     return 0
 

@@ -236,7 +236,7 @@ def _corrector(asm: Assembler, r0: NDArray[np.float64], lam: float, start: _Poin
 
 
 def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], tol_mm: float, max_iter: int,
-            first_step: float, known: _Point | None = None) -> tuple[_Point, int]:
+            first_step: float, known: _Point | None = None) -> tuple[_Point, int, bool]:
     """Follow the equilibrium from ``q0`` to the loads of ``asm`` along the Newton homotopy
     ``g(q) - (1 - lam) g(q0) = 0``, lam from 0 to 1 (``q0`` solves it at lam = 0: from an
     equilibrium under other loads it is the quasi-static path as those loads change into these;
@@ -251,7 +251,7 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
     predictor a chord step instead of a bare start.
     Every solved point is checked for stability (``_escape``); from an unstable one (the path
     went through a bifurcation) the solve goes downhill to a stable state (``_jump``) and on.
-    Returns the end point and the Newton iterations spent.
+    Returns the end point, the Newton iterations spent and whether it snapped through.
     """
     r0 = asm.gradient(q0)
     point = _Point(q0, _stress(asm.data, asm.gather(q0)), None, None, 0, np.inf, float(np.abs(r0).max()))
@@ -272,7 +272,7 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
         total += used
         if new is None and dl * 0.5 < MIN_STEP:  # a limit point: snap through and settle
             end, used = _jump(asm, r0, 1.0, point.q, nodes, tol_mm, JUMP_ITER)
-            return end, total + used
+            return end, total + used, True
         if new is None:
             dl *= 0.5
             continue
@@ -283,7 +283,7 @@ def _follow(asm: Assembler, q0: NDArray[np.float64], nodes: NDArray[np.int64], t
             total, flips, dl = total + used, flips + 1, 0.5 * dl
         lam, point = l1, new
         if lam == 1.0:
-            return point, total
+            return point, total, False
         dl = min(1.0, 2.0 * dl) if used <= 3 else (0.7 * dl if used >= 6 else dl)
     raise DeviceError(f"static solve: no equilibrium reached in {total} Newton iterations (load path at {lam:.4f})")
 
@@ -522,7 +522,26 @@ def solve_static(
     if cache is not None and cache.lu is not None and cache.q is not None and q0 is not None and (
             cache.q.shape == start.shape and np.array_equal(cache.q, start)):
         known = _Point(start, cache.extra["sig"], cache.lu, cache.extra["jac"], 0, np.inf, np.inf)
-    end, used = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first, known)
+    end, used, snapped = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first, known)
     if cache is not None and end.jac is not None:
         cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), {"sig": end.sig, "jac": end.jac}
-    return StaticResult(end.q, used, end.step, end.residual)
+    return StaticResult(end.q, used, end.step, end.residual, "snap" if snapped else "path")
+
+
+#: Newton iterations the overdamped relaxation of a step may take
+RELAX_ITER = 3000
+
+
+def relax_step(red: CorotModel, beam_current_ma: NDArray[np.float64], q0: NDArray[np.float64], *,
+               tol_mm: float = 1e-7, cache: TangentCache | None = None) -> StaticResult:
+    """The stable state a step of the loads to ``beam_current_ma`` relaxes to from ``q0``, in the
+    overdamped limit: a descent on the total energy under the new loads from ``q0`` (``_jump``:
+    Levenberg-Marquardt steps on the mixed tangent, every step downhill, its end a minimum), up
+    to RELAX_ITER Newton iterations. ``settled_by = "descent"``; a :class:`DeviceError` where it
+    stalls."""
+    asm = Assembler(red, element_loads(red, np.asarray(beam_current_ma, dtype=float)))
+    q = np.array(q0, dtype=float)
+    end, used = _jump(asm, asm.gradient(q), 1.0, q, red.node_dof.ravel(), tol_mm, RELAX_ITER)
+    if cache is not None and end.jac is not None:
+        cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), {"sig": end.sig, "jac": end.jac}
+    return StaticResult(end.q, used, end.step, end.residual, "descent")

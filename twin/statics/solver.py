@@ -199,12 +199,18 @@ def _element_terms(
 
 @dataclass(frozen=True)
 class StaticResult:
-    """Equilibrium: global dofs ``q`` (mm / rad), Newton ``iterations``, final step and residual."""
+    """Equilibrium: global dofs ``q`` (mm / rad), Newton ``iterations``, final step and residual;
+    ``settled_by`` says how the state was reached: ``path`` (the quasi-static path, followed to
+    its end), ``snap`` (the path met a limit point and the state snapped through to the stable
+    state below it), ``descent`` (the overdamped relaxation of the step) or ``dynamics`` (the
+    damped dynamics of the step), the last two where the path could not be followed
+    (:meth:`metatwin.twin.mechanics.Corotational.settle`)."""
 
     q: NDArray[np.float64]
     iterations: int
     step_mm: float
     residual_mn: float
+    settled_by: str = "path"
 
 
 def element_loads(red: Reduced, beam_current_ma: NDArray[np.float64]) -> NDArray[np.float64]:
