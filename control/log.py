@@ -126,6 +126,14 @@ class RunLog:
         self.rec.log(f"{controller}/shape/target", rr.Points3D(pts, colors=[60, 200, 60], radii=0.25),
                      static=True)
 
+    def at_time(self, controller: str, t_s: float, target_mm: NDArray[np.float64]) -> None:
+        """Put what follows on the ``time`` timeline at ``t_s`` (s, device time) and log the
+        target that holds then (a target that moves: a sequence)."""
+        self.rec.set_time("time", duration=float(t_s))
+        self.targets[controller] = np.asarray(target_mm, dtype=float)
+        pts = np.column_stack([self.sample.node_xy_mm, target_mm])
+        self.rec.log(f"{controller}/shape/target", rr.Points3D(pts, colors=[60, 200, 60], radii=0.25))
+
     def _jpeg(self, rgb: NDArray[np.uint8]) -> bytes:
         ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                                [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])

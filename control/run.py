@@ -56,7 +56,9 @@ class RunOutput:
 
 
 def scenario_target(scn: Scenario, sample: Sample) -> np.ndarray:
-    """(K,) target node displacements (mm) of the scenario."""
+    """(K,) target node displacements (mm) of the scenario (a sequence's: its first frame's)."""
+    if scn.sequence is not None:
+        return np.asarray(scn.sequence.targets(sample)[0])
     if scn.target.file:
         return file_target(sample, scn.target.file)
     return shape_target(sample, scn.target.shape, scn.target.amplitude)
@@ -176,7 +178,8 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
     feasible = scenario_feasible_set(scn)
     target = scenario_target(scn, sample)
     rng = np.random.default_rng(scn.seed)
-    log = RunLog(folder / "run.rrd", sample, scn.controllers, feasible.current_matrix_ma_per_v[: len(sample.beams)],
+    shown = ["sequence"] if scn.sequence is not None else scn.controllers
+    log = RunLog(folder / "run.rrd", sample, shown, feasible.current_matrix_ma_per_v[: len(sample.beams)],
                  recording_name=f"{scn.name} on {backend}")
     summary: dict[str, Any] = {"scenario": scn.name, "backend": backend, "sample": sample.name,
                                "target": target_summary(target, sample.length_mm), "controllers": []}
@@ -222,7 +225,12 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
             plant_backend.reset()
             plant_backend.capture()  # warm-up (the twin builds its renderer here), so no controller pays it
             sink = _Sinks(log, Progress(progress))
-            for name in scn.controllers:
+            if scn.sequence is not None:
+                from metatwin.control.sequences.run import run_sequence
+
+                summary.update(run_sequence(scn, plant_backend, measure, model, feasible, sample, log, sink,
+                                            progress))
+            for name in () if scn.sequence is not None else scn.controllers:
                 plant_backend.reset()
                 log.target(name, target)
                 log.text(f"{name}: start", name)

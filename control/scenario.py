@@ -21,6 +21,8 @@ line naming the file, the key, the bad value and what is allowed. The layout::
     [camera]       overrides of metatwin.twin.cameras.CameraSpec (passed through, checked by the twin)
     [hil]          keyword options of metatwin.rig.hil.open_hil
     [sim]          overrides of metatwin.twin.mechanics.SimSpec, e.g. model = "corot" (checked here)
+    [sequence]     a target in time instead of [target]: fps, duration_s, generator, params, mode, ...
+                   (metatwin.control.sequences.config)
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ from typing import Any
 from metatwin.control.broyden import BroydenConfig
 from metatwin.control.config import choice, literal, number, parse_section, set_dotted
 from metatwin.control.experiment import ExperimentConfig
+from metatwin.control.sequences.config import Sequence, parse_sequence
 from metatwin.control.targets import shape_names
 from metatwin.core.errors import ConfigError
 from metatwin.core.overrides import apply_overrides
@@ -133,13 +136,16 @@ class Scenario:
     camera: tuple[tuple[str, Any], ...] = ()
     hil: tuple[tuple[str, Any], ...] = ()
     sim: tuple[tuple[str, Any], ...] = ()
+    sequence: Sequence | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved scenario (every default filled in), JSON-ready."""
-        out = dataclasses.asdict(self)
+        seq = self.sequence
+        out = dataclasses.asdict(dataclasses.replace(self, sequence=None))
         out["camera"] = dict(self.camera)
         out["hil"] = dict(self.hil)
         out["sim"] = dict(self.sim)
+        out["sequence"] = None if seq is None else seq.to_dict()
         return out
 
     @property
@@ -179,7 +185,7 @@ def load_scenario(path: str | Path, overrides: dict[str, str] | None = None) -> 
 def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     """Check the parsed tables ``raw`` (see :func:`load_scenario`)."""
     top_keys = {f.name for f in dataclasses.fields(TopConfig)}
-    known = top_keys | set(SECTIONS) | set(PASS_THROUGH)
+    known = top_keys | set(SECTIONS) | set(PASS_THROUGH) | {"sequence"}
     for key in raw:
         if key not in known:
             raise ConfigError(f"{source}: unknown key '{key}'; allowed keys are: {', '.join(sorted(known))}")
@@ -220,10 +226,11 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     mdl: ModelConfig = sec["model"]
     if mdl.file and not Path(mdl.file).is_absolute():
         mdl = dataclasses.replace(mdl, file=str(path.parent / mdl.file))
+    sequence = parse_sequence(raw["sequence"], source, path, sample) if "sequence" in raw else None
     return Scenario(
         str(path), top.name or path.stem, top.description, top.sample, top.seed, top.controllers,
         sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
-        passthrough["camera"], passthrough["hil"], passthrough["sim"],
+        passthrough["camera"], passthrough["hil"], passthrough["sim"], sequence,
     )
 
 

@@ -71,6 +71,7 @@ class TwinBackend:
         self.last = SettleStats()
         self._model: mujoco.MjModel | None = None
         self._renderer: object | None = None
+        self._motion: Any = None  # a dynamics_corot.Motion while the twin runs on a clock
 
     # ----- Backend contract ---------------------------------------------------------------------
     @property
@@ -83,6 +84,7 @@ class TwinBackend:
 
     def apply(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
         v = check_limits(volts, self.limits_, self.network.current_matrix, self.n_ports)
+        self._motion = None  # at rest: the static state is what shows
         self.settle(v)
         return v
 
@@ -97,6 +99,38 @@ class TwinBackend:
         self.last = SettleStats(res.iterations, time.perf_counter() - t0, res.settled_by)
         return self.last
 
+    # ----- on a clock ---------------------------------------------------------------------------
+    def apply_timed(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Switch the volts now, on the twin's clock: checked as :meth:`apply`; the static
+        equilibrium under them is settled (:meth:`static_dz_mm`), and the sample moves towards
+        it from where it is, with the velocity it has, as :meth:`advance` lets device time pass
+        (:class:`~metatwin.twin.dynamics_corot.Motion`: the corotational Newmark integrator).
+        Needs the corotational model; :meth:`apply` and :meth:`reset` stop the clock."""
+        from metatwin.twin.dynamics_corot import Motion
+
+        if self.sim.model != "corot":
+            raise ConfigError(f"the twin's clocked motion needs sim.model = 'corot', got {self.sim.model!r}")
+        v = check_limits(volts, self.limits_, self.network.current_matrix, self.n_ports)
+        if self._motion is None:
+            self._motion = Motion(self.reduced, self._q)
+        self.settle(v)
+        self._motion.switch(self._current)
+        return v
+
+    def advance(self, dt_ms: float) -> None:
+        """Let ``dt_ms`` (ms, >= 0) of device time pass since the last :meth:`apply_timed`."""
+        if not dt_ms >= 0:
+            raise ConfigError(f"advance: dt_ms must be >= 0, got {dt_ms!r}")
+        if self._motion is not None and dt_ms > 0:
+            self._motion.advance(dt_ms)
+
+    def static_dz_mm(self) -> NDArray[np.float64]:
+        """(K,) node displacements (mm) of the static equilibrium under the last volts (on a
+        clock, the state the sample moves towards)."""
+        dof = self.reduced.node_dof[:, 2]
+        zero = self._q_ref[dof] if self._z_zero is None else self._z_zero
+        return np.asarray(self._q[dof] - zero)
+
     def capture(self) -> Frame:
         from metatwin.twin.render import StereoRenderer
 
@@ -109,6 +143,7 @@ class TwinBackend:
         return Frame(left, right, self._volts.copy(), t0, t1, self.node_xyz_mm(), self.node_dz_mm())
 
     def reset(self) -> None:
+        self._motion = None
         self._q = self._q_ref.copy()
         self._volts = np.zeros(self.n_ports)
         self._current = np.zeros(len(self.sample.beams))
@@ -132,8 +167,8 @@ class TwinBackend:
         return self._current.copy()
 
     def node_xyz_mm(self) -> NDArray[np.float64]:
-        """(K, 3) node positions (sample frame, mm) in the current state."""
-        u = self._q[self.reduced.node_dof]
+        """(K, 3) node positions (sample frame, mm) in the current (displayed) state."""
+        u = self._displayed[self.reduced.node_dof]
         return np.c_[self.sample.node_xy_mm, np.zeros(self.sample.n_nodes)] + u
 
     def node_dz_mm(self) -> NDArray[np.float64]:
@@ -141,7 +176,7 @@ class TwinBackend:
         given to :meth:`zero_from`, if any)."""
         dof = self.reduced.node_dof[:, 2]
         zero = self._q_ref[dof] if self._z_zero is None else self._z_zero
-        return np.asarray(self._q[dof] - zero)
+        return np.asarray(self._displayed[dof] - zero)
 
     def rest_node_z_mm(self) -> NDArray[np.float64]:
         """(K,) node heights (mm, sample frame) of this twin's 0 V state."""
@@ -155,6 +190,10 @@ class TwinBackend:
         if z.shape != (self.sample.n_nodes,) or not np.all(np.isfinite(z)):
             raise ConfigError(f"zero_from: expected {self.sample.n_nodes} finite node heights, got shape {z.shape}")
         self._z_zero = z.copy()
+
+    @property
+    def _displayed(self) -> NDArray[np.float64]:
+        return self._q if self._motion is None else self._motion.q
 
     @property
     def _camera(self) -> CameraSpec:
@@ -172,7 +211,7 @@ class TwinBackend:
 
     def _posed(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         model, data = self.mujoco_model()
-        self._poser.write(data, self._q, self._current)
+        self._poser.write(data, self._displayed, self._current)
         mujoco.mj_kinematics(model, data)  # bodies (markers) ...
         mujoco.mj_comPos(model, data)
         mujoco.mj_camlight(model, data)  # ... cameras and lights ...

@@ -242,11 +242,7 @@ def rest_after_step(red: CorotModel, q0: F64, current_to_ma: F64, damping: Dampi
 
     This is what the device does when its volts jump, and the twin's answer where the
     quasi-static path from ``q0`` cannot be followed (:meth:`metatwin.twin.mechanics.Corotational.settle`)."""
-    zero = np.zeros(len(red.sample.beams))
-    asm0 = Assembler(red, element_loads(red, zero))
-    _, _, k_flat = asm0.terms(np.zeros(red.n_dof))
-    mass = lumped_mass_mg(red)
-    alpha, beta = rayleigh(damping, 2 * np.pi * first_frequency_hz(asm0, k_flat, mass) * 1e-3)
+    mass, alpha, beta = flat_damping(red, damping)
     asm = Assembler(red, element_loads(red, np.asarray(current_to_ma, dtype=float)))
     stepper = _Stepper(asm, mass, alpha, beta, tol_mm)
     grad0 = asm.gradient(q0)
@@ -255,17 +251,83 @@ def rest_after_step(red: CorotModel, q0: F64, current_to_ma: F64, damping: Dampi
     moving = mass > 0
     t = 0.0
     while t < max_ms:
-        parts = 1
-        while True:
-            s: _State | None = state
-            for _ in range(parts):
-                s = stepper.step(s, dt_ms / parts) if s is not None else None
-            if s is not None:
-                break
-            parts *= 2
-            if parts > MAX_SPLIT:
-                raise DeviceError(f"settle: no converged time step of the step's dynamics at t = {t:.1f} ms")
-        state, t = s, t + dt_ms
+        state, t = _split_step(stepper, state, dt_ms, t), t + dt_ms
         if float(np.abs(state.v[moving]).max()) < REST_MM_PER_MS:
             return state.q, t, stepper.iterations
     raise DeviceError(f"settle: the step's damped dynamics still move after {max_ms:.0f} ms of device time")
+
+
+def flat_damping(red: CorotModel, damping: Damping = Damping()) -> tuple[F64, float, float]:  # noqa: B008
+    """The lumped mass (n_dof,) (mg) and the Rayleigh coefficients ``alpha`` (1/ms), ``beta`` (ms)
+    with the ratio ``damping.zeta`` at the first mode of the unloaded flat sample: one damping
+    for every state of a sample, as a material's is."""
+    zero = np.zeros(len(red.sample.beams))
+    asm0 = Assembler(red, element_loads(red, zero))
+    _, _, k_flat = asm0.terms(np.zeros(red.n_dof))
+    mass = lumped_mass_mg(red)
+    alpha, beta = rayleigh(damping, 2 * np.pi * first_frequency_hz(asm0, k_flat, mass) * 1e-3)
+    return mass, alpha, beta
+
+
+def _split_step(stepper: _Stepper, state: _State, dt_ms: float, t_ms: float) -> _State:
+    """One interval ``dt_ms`` of ``stepper``, split in two again and again (down to dt / MAX_SPLIT)
+    where a step does not converge."""
+    parts = 1
+    while True:
+        s: _State | None = state
+        for _ in range(parts):
+            s = stepper.step(s, dt_ms / parts) if s is not None else None
+        if s is not None:
+            return s
+        parts *= 2
+        if parts > MAX_SPLIT:
+            raise DeviceError(f"dynamics: no converged time step at t = {t_ms:.2f} ms even at dt / {MAX_SPLIT}")
+
+
+#: the time step (ms) of the twin's motion on a clock
+MOTION_DT_MS = 0.5
+
+
+class Motion:
+    """The sample moving on a clock while its beam currents switch (a sequence played in time):
+    the corotational Newmark integrator of the time response (:class:`_Stepper`, lumped mass,
+    Rayleigh damping of :func:`flat_damping`) whose state (dofs, velocities, accelerations)
+    carries across switches. ``q0``: the starting state, at rest."""
+
+    def __init__(self, red: CorotModel, q0: F64, damping: Damping = Damping(),  # noqa: B008
+                 dt_ms: float = MOTION_DT_MS, tol_mm: float = 1e-7) -> None:
+        self.red, self.dt_ms, self.tol_mm = red, dt_ms, tol_mm
+        self.mass, self.alpha, self.beta = flat_damping(red, damping)
+        q = np.array(q0, dtype=float)
+        asm0 = Assembler(red, element_loads(red, np.zeros(len(red.sample.beams))))
+        sig = corot_solver._stress(asm0.data, asm0.gather(q))
+        self.state = _State(q, np.zeros(red.n_dof), np.zeros(red.n_dof), sig)
+        self.stepper: _Stepper | None = None
+        self.t_ms = 0.0
+
+    @property
+    def q(self) -> F64:
+        """The current dofs (mm, rad)."""
+        return self.state.q
+
+    def switch(self, beam_current_ma: F64) -> None:
+        """The beam currents (mA) switch now."""
+        asm = Assembler(self.red, element_loads(self.red, np.asarray(beam_current_ma, dtype=float)))
+        self.stepper = _Stepper(asm, self.mass, self.alpha, self.beta, self.tol_mm)
+        s = self.state
+        grad = asm.gradient(s.q)
+        # the new loads' acceleration, with the drag (the pieces' damping enters from the first step)
+        force = -grad - self.mass * self.alpha * s.v
+        a = np.where(self.mass > 0, force / np.where(self.mass > 0, self.mass, 1.0), 0.0)
+        self.state = _State(s.q, s.v, a, corot_solver._stress(asm.data, asm.gather(s.q)))
+
+    def advance(self, dt_ms: float) -> None:
+        """Integrate ``dt_ms`` (ms) of device time under the present currents."""
+        if self.stepper is None:
+            raise DeviceError("dynamics: advance before any switch of the currents")
+        left = float(dt_ms)
+        while left > 1e-12:
+            h = min(self.dt_ms, left)
+            self.state = _split_step(self.stepper, self.state, h, self.t_ms)
+            self.t_ms += h
+            left -= h

@@ -65,6 +65,18 @@ def _run(args: argparse.Namespace) -> int:
                        progress=None if args.quiet else sys.stderr, pause=ask_operator)
     if args.json:
         print(json.dumps({**out.summary, "rrd": str(out.rrd)}, indent=1))
+    elif "sequence" in out.summary:
+        q = out.summary["sequence"]
+        print(f"sequence ({q['generator']}, {q['mode']}): {q['frames']} frames at {q['fps']:g} fps, "
+              f"{q['device_s']:.2f} s of device time")
+        print(f"  played max |e| {100 * q['max_abs_error']:.2f}% L (worst frame {q['worst_frame']}), RMS "
+              f"{100 * q['rms_error']:.2f}% L, lag {q['lag_ms']:.0f} ms; dynamics {q['realtime_factor']:.1f} s "
+              "of wall time a device second")
+        worst = max(out.summary["frames"], key=lambda f: f["best_feasible_max_error"])
+        print(f"  hardest frame to reach: t = {worst['t_s']:.3f} s, best feasible max |e| "
+              f"{100 * worst['best_feasible_max_error']:.2f}% L")
+        print(f"recording: {out.rrd}")
+        return 0
     else:
         print(format_table(out.summary["controllers"]))
         if "model" in out.summary:
