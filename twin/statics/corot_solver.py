@@ -72,7 +72,7 @@ def build_corot(
         raise ConfigError(f"sim.piece_mm must be a positive number of mm, got {piece_mm!r}")
     pm = point_mass_indices(sample, point_masses)
     pcs = build_pieces(sample, field_spec, ds_mm, piece_mm, tuple(pm), gravity)
-    num = DofNumbering(sample, node_joint)
+    num = DofNumbering(sample, node_joint, cut)
     dofs: list[list[int]] = []
     for bi, seg in enumerate(sample.beams):
         dofs += num.chain(seg, sum(1 for pc in pcs.pieces if pc.beam == bi), seg.name in cut)

@@ -64,16 +64,27 @@ def point_mass_indices(sample: Sample, point_masses: tuple[tuple[str, float, flo
 
 class DofNumbering:
     """Global dof numbers: 3 translations per node, rotations per node and axis ('pin') or shared
-    ('rigid'); ports are clamped (-1). ``new(n)`` hands out the next n numbers."""
+    ('rigid'); ports are clamped (-1). ``new(n)`` hands out the next n numbers.
 
-    def __init__(self, sample: Sample, node_joint: str):
+    With ``cut`` beams, a crossing where every beam of one axis is cut holds only two stubs of
+    that axis (the cut beams' halves at the node), which a pin would let swing freely about it:
+    there the stubs' rotation is the crossing's own (the other axis's), as the bonded ribbons of a
+    real crossing carry them."""
+
+    def __init__(self, sample: Sample, node_joint: str, cut: tuple[str, ...] = ()):
         if node_joint not in ("pin", "rigid"):
             raise ConfigError(f"sim.node_joint must be 'pin' or 'rigid', got {node_joint!r}")
         self.count = 0
         self.node_t = {name: self.new(3) for name in sample.node_names}
         self.node_r: dict[tuple[str, str], list[int]] = {}
+        stubs = {(n, b.axis) for b in sample.beams for n in (b.start, b.end)}
+        stubs = {key for key in stubs if all(
+            b.name in cut for b in sample.beams if b.axis == key[1] and key[0] in (b.start, b.end))}
         for name in sample.node_names:
-            if node_joint == "rigid":
+            if (name, "row") in stubs or (name, "col") in stubs:
+                shared = self.new(3)
+                self.node_r[(name, "row")] = self.node_r[(name, "col")] = shared
+            elif node_joint == "rigid":
                 shared = self.new(3)
                 self.node_r[(name, "row")] = self.node_r[(name, "col")] = shared
             else:
@@ -122,7 +133,7 @@ def build_reduced(
     """Condense and assemble. ``point_masses``: (beam name, arc fraction, mass mg)."""
     pm = point_mass_indices(sample, point_masses)
     pairs = build_halves(sample, field_spec, ds_mm, tuple(pm), gravity)
-    num = DofNumbering(sample, node_joint)
+    num = DofNumbering(sample, node_joint, cut)
     halves: list[Half] = []
     dofs: list[list[int]] = []
     for seg, (ha, hb) in zip(sample.beams, pairs, strict=True):
