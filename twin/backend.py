@@ -112,7 +112,7 @@ class TwinBackend:
             raise ConfigError(f"the twin's clocked motion needs sim.model = 'corot', got {self.sim.model!r}")
         v = check_limits(volts, self.limits_, self.network.current_matrix, self.n_ports)
         if self._motion is None:
-            self._motion = Motion(self.reduced, self._q)
+            self._motion = Motion(self.reduced, self._q, dt_ms=self.sim.motion_dt_ms)
         self.settle(v)
         self._motion.switch(self._current)
         return v

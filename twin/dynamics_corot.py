@@ -284,7 +284,7 @@ def _split_step(stepper: _Stepper, state: _State, dt_ms: float, t_ms: float) -> 
             raise DeviceError(f"dynamics: no converged time step at t = {t_ms:.2f} ms even at dt / {MAX_SPLIT}")
 
 
-#: the time step (ms) of the twin's motion on a clock
+#: the default time step (ms) of the twin's motion on a clock (``sim.motion_dt_ms``)
 MOTION_DT_MS = 0.5
 
 

@@ -109,8 +109,9 @@ class SimSpec:
     the shape is a function of the volts alone (the state reached by loading from rest, as an FEA
     run would). They differ where the sample has several stable states (its serpentines' legs can
     twist either way: docs/physics.md, "Load-path dependence"); ``rest`` costs a solve from the
-    0 V state per settle. Unknown models and load paths are refused here, when the settings are
-    parsed."""
+    0 V state per settle. ``motion_dt_ms``: the time step (ms) of the twin's motion on a clock
+    (a sequence played in time). Unknown models and load paths are refused here, when the
+    settings are parsed."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3
@@ -122,9 +123,12 @@ class SimSpec:
     model: str = "corot"
     piece_mm: float = PIECE_MM
     load_path: str = "warm"
+    motion_dt_ms: float = 0.5
 
     def __post_init__(self) -> None:
         get_model(self.model)
+        if not (self.motion_dt_ms > 0 and self.motion_dt_ms <= 10.0):
+            raise ConfigError(f"sim.motion_dt_ms must be in (0, 10] ms, got {self.motion_dt_ms!r}")
         if self.load_path not in LOAD_PATHS:
             raise ConfigError(f"sim.load_path must be 'warm' or 'rest', got {self.load_path!r}")
 

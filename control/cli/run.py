@@ -36,7 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     for part, help_text in (("control", "model-driven inverse time; --loops: loops to converge"),
                             ("twin", "twin settling and rendering"),
                             ("vision", "stereo measurement"),
-                            ("rig", "rig link round trip and HIL overhead")):
+                            ("rig", "rig link round trip and HIL overhead"),
+                            ("sequence", "the twin's motion on a clock: real-time factor, error vs the converged one")):
         p = bsub.add_parser(part, help=help_text)
         p.add_argument("--json", action="store_true", help="print JSON")
         if part == "control":
@@ -97,7 +98,8 @@ def ask_operator(step: str) -> None:
 
 
 BENCH_MODULES = {"control": "metatwin.control.bench", "twin": "metatwin.twin.bench",
-                 "vision": "metatwin.control.vision.bench", "rig": "metatwin.control.bench_rig"}
+                 "vision": "metatwin.control.vision.bench", "rig": "metatwin.control.bench_rig",
+                 "sequence": "metatwin.control.bench_sequence"}
 
 
 def _bench(args: argparse.Namespace) -> int:
