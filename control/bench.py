@@ -131,6 +131,8 @@ def bench_loops(folder: Path, progress: Any) -> list[dict[str, Any]]:
     out = []
     for path in sorted(folder.glob("*.toml")):
         scn = load_scenario(path, {"measurement.source": "truth"})
+        if scn.sequence is not None:  # (a sequence has no controllers to compare: bench sequence)
+            continue
         if progress is not None:
             print(f"bench: {scn.name} ...", file=progress, flush=True)
         with TruthOnly(open_twin_for(scn, perturbed=True)) as plant, \

@@ -106,24 +106,26 @@ def test_the_twin_on_a_clock_is_the_response_integrator_and_comes_to_rest_on_the
     equilibrium under its volts. (Not the quasi-static path's: the 2x2's slack legs have several
     stable states, and this step's dynamics end in another one, 0.22 mm lower at n0_0.)"""
     from metatwin.twin.backend import open_twin
-    from metatwin.twin.dynamics_corot import MOTION_DT_MS, integrate
+    from metatwin.twin.dynamics_corot import integrate
+    from metatwin.twin.mechanics import SimSpec
     from metatwin.twin.statics import corot_solver
 
     s = get_sample("2x2-nonlinear")
-    with open_twin(s) as twin:
+    dt = 1.0
+    with open_twin(s, sim=SimSpec(motion_dt_ms=dt)) as twin:
         a = twin.network.current_matrix
         q0 = twin._q.copy()
         v = np.array([0.6, 0.0, 0.0, 0.6, 0.0, 0.0, 0.0, 0.0])
         twin.apply_timed(v)
         motion = twin._motion
         nodes = twin.reduced.node_dof[:, 2]
-        ref, _, _ = integrate(twin.reduced, a @ v, q0, motion.mass, motion.alpha, motion.beta, MOTION_DT_MS, 8, 1e-7)
+        ref, _, _ = integrate(twin.reduced, a @ v, q0, motion.mass, motion.alpha, motion.beta, dt, 8, 1e-7)
         seen = []
         for _ in range(8):
-            twin.advance(MOTION_DT_MS)
+            twin.advance(dt)
             seen.append(twin._displayed[nodes] - q0[nodes])
         assert np.allclose(np.array(seen), ref[1:], atol=1e-9)
-        twin.advance(600.0)
+        twin.advance(400.0)
         rest = twin._motion.q
         assert np.abs(twin._motion.state.v).max() < 1e-6  # at rest (mm/ms) ...
         polished = corot_solver.solve_static(twin.reduced, a @ v, rest).q
@@ -136,7 +138,8 @@ def test_a_sequence_runs_through_metatwin_run(tmp_path):
     path = _scenario(tmp_path, 'generator = "file"\nfile = "frames.json"\nduration_s = 0.1')
     out = tmp_path / "run"
     res = subprocess.run([sys.executable, "-m", "metatwin.control.cli", "run", str(path), "--json", "--out",
-                          str(out), "--quiet", "--set", "model.sweep_points=2"], capture_output=True, text=True,
+                          str(out), "--quiet", "--set", "model.sweep_points=2", "--set", "sim.motion_dt_ms=1.0"],
+                         capture_output=True, text=True,
                          timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads(res.stdout)
