@@ -4,7 +4,7 @@ Random (set-up, command) pairs: the set-up drawn from :data:`metatwin.twin.range
 (field 0-0.5 T, uniform or the magnet's field at a pose within +-15 mm and +-30 deg, E_PI
 1.5-4 GPa, h_PI 5-12 um, up to 0.5 mg on a beam, up to two cut beams), the command a random
 feasible drive settled from the twin's last state. Every settle must return, and its state must
-be a stable equilibrium: a positive definite tangent and a gradient below 1e-5 mN. Where the
+be a stable equilibrium: a positive definite tangent, and a Newton step from it below 10 nm. Where the
 quasi-static path cannot be followed the twin relaxes the step (``settled_by`` ``descent`` or
 ``dynamics``: :meth:`metatwin.twin.mechanics.Corotational.settle`).
 """
@@ -22,10 +22,14 @@ from metatwin.twin.statics import corot_solver
 
 
 def _is_stable(twin, current_ma) -> tuple[bool, float]:
+    """Whether the twin's state has a positive definite tangent, and how far (mm) its Newton step
+    would still move a node: the distance to the equilibrium."""
     asm = corot_solver.Assembler(twin.reduced, corot_solver.element_loads(twin.reduced, current_ma))
     _, grad, hess = asm.terms(twin._q)
     lu = asm.factor(hess)
-    return lu is not None and lu.positive_definite(), float(np.abs(grad).max())
+    if lu is None or not lu.positive_definite():
+        return False, float("inf")
+    return True, float(np.abs(lu.solve(-grad)[twin.reduced.node_dof]).max())
 
 
 def _campaign(name: str, setups: int, commands: int, seed: int) -> dict[str, int]:
@@ -39,7 +43,7 @@ def _campaign(name: str, setups: int, commands: int, seed: int) -> dict[str, int
                 v = random_drive(rng, a)
                 twin.apply(v)  # a failure to settle raises: a bug
                 stable, residual = _is_stable(twin, a @ v)
-                # (1e-5 mN: a thousandth of the Lorentz force on one beam at the current limit)
+                # within 10 nm of the equilibrium (the stereo resolution is ~6 um)
                 assert stable and residual < 1e-5, (setup.describe(), v.tolist(), residual)
                 how[twin.last.settled_by] += 1
     return how

@@ -14,9 +14,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from metatwin.core.errors import ConfigError
 from metatwin.core.samples import Sample
 from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.perturb import Perturbation
+from metatwin.twin.statics.solver import floating_runs
 
 __all__ = ["STUDY_RANGES", "Setup", "StudyRanges", "random_setup"]
 
@@ -56,7 +58,8 @@ class Setup:
 def random_setup(sample: Sample, rng: np.random.Generator, ranges: StudyRanges = STUDY_RANGES) -> Setup:
     """A set-up drawn uniformly from ``ranges``: half of the draws in the uniform field, half in
     the magnet's field at a random pose; a mass on a random beam in half of them; 0, 1 or 2 cut
-    beams (distinct, never the loaded one)."""
+    beams (distinct, never the loaded one, never all the beams at a node: that piece would fall
+    away)."""
 
     def uniform(r: tuple[float, float]) -> float:
         return float(rng.uniform(*r))
@@ -75,5 +78,11 @@ def random_setup(sample: Sample, rng: np.random.Generator, ranges: StudyRanges =
     loaded = order[0] if rng.random() < 0.5 else ""
     n_cut = int(rng.integers(0, ranges.max_cuts + 1))
     cut = tuple(order[1:1 + n_cut])
+    while cut:  # cuts that would detach a piece of the sample (a node with no intact beam) are redrawn
+        try:
+            floating_runs(sample, cut)
+            break
+        except ConfigError:
+            cut = tuple(names[i] for i in rng.choice(len(names), n_cut, replace=False) if names[i] != loaded)
     pert = Perturbation(mass_mg=uniform(ranges.mass_mg) if loaded else 0.0, mass_beam=loaded, cut=cut)
     return Setup(drawn, field, pert)

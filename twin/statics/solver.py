@@ -62,14 +62,43 @@ def point_mass_indices(sample: Sample, point_masses: tuple[tuple[str, float, flo
     return out
 
 
+def floating_runs(sample: Sample, cut: tuple[str, ...]) -> set[tuple[str, str]]:
+    """The (node, axis) pairs whose line (a row or a column: port, nodes, port) the ``cut`` beams
+    have parted from both its ports: runs of nodes joined by intact beams that reach no port
+    through an intact beam. Refuses (:class:`ConfigError`) cuts that leave a node with no intact
+    beam at all: that piece of the sample falls away."""
+    lines: dict[str, list[Beam]] = {}
+    for beam in sample.beams:
+        lines.setdefault(beam.name.split(".")[0], []).append(beam)
+    floating: set[tuple[str, str]] = set()
+    for line in lines.values():
+        line.sort(key=lambda bm: int(bm.name.split(".")[1]))
+        nodes = [bm.end for bm in line[:-1]]
+        run: list[str] = []
+        anchored = line[0].name not in cut
+        for j, node in enumerate(nodes):
+            run.append(node)
+            if line[j + 1].name in cut or j == len(nodes) - 1:
+                if j == len(nodes) - 1 and line[-1].name not in cut:
+                    anchored = True
+                if not anchored:
+                    floating.update((n, line[0].axis) for n in run)
+                run, anchored = [], False
+    for node in sample.node_names:
+        if all(bm.name in cut for bm in sample.beams if node in (bm.start, bm.end)):
+            raise ConfigError(f"perturbation.cut: every beam at node {node} is cut, so that piece of the sample "
+                              "falls away; cut fewer beams there")
+    return floating
+
+
 class DofNumbering:
     """Global dof numbers: 3 translations per node, rotations per node and axis ('pin') or shared
     ('rigid'); ports are clamped (-1). ``new(n)`` hands out the next n numbers.
 
-    With ``cut`` beams, a crossing where every beam of one axis is cut holds only two stubs of
-    that axis (the cut beams' halves at the node), which a pin would let swing freely about it:
-    there the stubs' rotation is the crossing's own (the other axis's), as the bonded ribbons of a
-    real crossing carry them."""
+    With ``cut`` beams, a line (row or column) parted from both its ports (:func:`floating_runs`)
+    hangs from its crossings only, where pins would let it spin about its own axis or swing
+    about a node: there the line's rotation is the crossing's own (the other axis's), as the
+    bonded ribbons of a real crossing carry it."""
 
     def __init__(self, sample: Sample, node_joint: str, cut: tuple[str, ...] = ()):
         if node_joint not in ("pin", "rigid"):
@@ -77,11 +106,9 @@ class DofNumbering:
         self.count = 0
         self.node_t = {name: self.new(3) for name in sample.node_names}
         self.node_r: dict[tuple[str, str], list[int]] = {}
-        stubs = {(n, b.axis) for b in sample.beams for n in (b.start, b.end)}
-        stubs = {key for key in stubs if all(
-            b.name in cut for b in sample.beams if b.axis == key[1] and key[0] in (b.start, b.end))}
+        floating = floating_runs(sample, cut) if cut else set()
         for name in sample.node_names:
-            if (name, "row") in stubs or (name, "col") in stubs:
+            if sample.sample.column_beams and ((name, "row") in floating or (name, "col") in floating):
                 shared = self.new(3)
                 self.node_r[(name, "row")] = self.node_r[(name, "col")] = shared
             elif node_joint == "rigid":
