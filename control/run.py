@@ -166,6 +166,8 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
 
     if plant is None:
         check_backend(scn, backend, rig_address)
+    if scn.sequence is not None and backend != "twin":
+        raise ConfigError(f"{scn.path}: a [sequence] plays in time on the twin's clock; allowed: --backend twin")
     step = operator_step(scn, backend)
     if step and pause is None:
         raise ConfigError(f"{scn.path}: the perturbation is the operator's on the rig ({step}); "
