@@ -18,7 +18,8 @@ SEQUENCES = sorted(p for p in SCENARIOS.glob("*.toml") if "sequence" in p.name o
 
 def test_the_papers_sequences_are_shipped():
     names = {p.stem for p in SEQUENCES}
-    assert {"4x4_morph_sequence", "8x8_morph_sequence", "4x4_droplet_impact", "8x8_droplet_impact"} <= names
+    assert {"1x8_droplet_drip", "4x4_morph_sequence", "8x8_morph_sequence", "4x4_droplet_impact",
+            "8x8_droplet_impact"} <= names
 
 
 @pytest.mark.parametrize("path", SEQUENCES, ids=lambda p: p.stem)
@@ -28,7 +29,10 @@ def test_each_sequence_fits_the_device(path):
     assert seq is not None and seq.config.n_frames >= 10 and seq.config.fps == 30.0
     s = get_sample(scn.sample)
     t = seq.targets(s)
-    assert np.abs(t).max() <= 0.15 * s.length_mm  # within the device's reach (u/L up to ~0.3)
+    # within the device's reach: meshes to ~0.3 L, a single beam of the 1x8 array ~4.4 mm at the
+    # current limit (docs/physics.md, Table 1)
+    reach_mm = 3.5 if scn.sample == "1x8-beams" else 0.15 * s.length_mm
+    assert np.abs(t).max() <= reach_mm
     # no node moves more than 0.04 L a frame: the device settles within ~2 frames (< 70 ms)
     assert np.abs(np.diff(t, axis=0)).max() <= 0.04 * s.length_mm
 
