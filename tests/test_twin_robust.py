@@ -4,7 +4,8 @@ Random (set-up, command) pairs: the set-up drawn from :data:`metatwin.twin.range
 (field 0-0.5 T, uniform or the magnet's field at a pose within +-15 mm and +-30 deg, E_PI
 1.5-4 GPa, h_PI 5-12 um, up to 0.5 mg on a beam, up to two cut beams), the command a random
 feasible drive settled from the twin's last state. Every settle must return, and its state must
-be a stable equilibrium: a positive definite tangent, and a Newton step from it below 10 nm. Where the
+be a stable equilibrium (a positive definite tangent, or a neutral one: a flat valley whose lowest
+eigenvalue is above NEUTRAL_CURVATURE), and a Newton step from it below 10 nm. Where the
 quasi-static path cannot be followed the twin relaxes the step (``settled_by`` ``descent`` or
 ``dynamics``: :meth:`metatwin.twin.mechanics.Corotational.settle`).
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.sparse.linalg as spla
 
 from metatwin.core.network import random_drive
 from metatwin.core.samples import get_sample
@@ -20,15 +22,26 @@ from metatwin.twin.backend import open_twin
 from metatwin.twin.ranges import STUDY_RANGES, random_setup
 from metatwin.twin.statics import corot_solver
 
+#: the most negative curvature (mN mm per mm^2 or rad^2) a state may have and count as neutral:
+#: a flat valley (a near-mechanism, e.g. stubs of cut beams), not a saddle; the smallest pivots of
+#: a settled 4x4's tangent are ~2e-3
+NEUTRAL_CURVATURE = -1e-4
+
 
 def _is_stable(twin, current_ma) -> tuple[bool, float]:
-    """Whether the twin's state has a positive definite tangent, and how far (mm) its Newton step
-    would still move a node: the distance to the equilibrium."""
+    """Whether the twin's state is a stable (or neutral) equilibrium: its tangent positive definite,
+    or its lowest eigenvalue (shift-invert Lanczos near 0) above NEUTRAL_CURVATURE; and how far
+    (mm) a Newton step from it would still move a node: the distance to the equilibrium."""
     asm = corot_solver.Assembler(twin.reduced, corot_solver.element_loads(twin.reduced, current_ma))
     _, grad, hess = asm.terms(twin._q)
     lu = asm.factor(hess)
-    if lu is None or not lu.positive_definite():
+    if lu is None:
         return False, float("inf")
+    if not lu.positive_definite():
+        lowest = float(spla.eigsh(hess, k=1, sigma=0.0, which="LM", v0=np.ones(hess.shape[0]),
+                                  return_eigenvectors=False)[0])
+        if lowest < NEUTRAL_CURVATURE:
+            return False, float("inf")
     return True, float(np.abs(lu.solve(-grad)[twin.reduced.node_dof]).max())
 
 
