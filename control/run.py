@@ -146,13 +146,15 @@ def operator_step(scn: Scenario, backend: str) -> str:
 
 def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "", out_dir: Path | None = None,
                  progress: TextIO | None = sys.stderr, plant: Backend | None = None,
-                 reference: Backend | None = None, pause: Callable[[str], None] | None = None) -> RunOutput:
+                 reference: Backend | None = None, pause: Callable[[str], None] | None = None,
+                 video: Path | None = None) -> RunOutput:
     """Run every controller of ``scn`` on ``backend``; write the run folder; return the summary.
 
     ``plant``/``reference`` inject ready backends (tests, notebooks) instead of opening ``backend``;
     the caller then owns them (the run closes neither). ``pause(step)`` returns once the operator
     has made the perturbation ``step`` on the rig (:func:`operator_step`); a rig scenario with a
-    perturbation and no ``pause`` is refused before anything is opened.
+    perturbation and no ``pause`` is refused before anything is opened. ``video``: a sequence's
+    side-by-side clip (docs/sequences.md).
     """
     from metatwin.control.plants import (
         calibration_for,
@@ -166,6 +168,8 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
 
     if plant is None:
         check_backend(scn, backend, rig_address)
+    if video is not None and scn.sequence is None:
+        raise ConfigError(f"--video: {scn.path} has no [sequence]; allowed: a sequence scenario")
     if scn.sequence is not None and backend != "twin":
         raise ConfigError(f"{scn.path}: a [sequence] plays in time on the twin's clock; allowed: --backend twin")
     step = operator_step(scn, backend)
@@ -231,7 +235,7 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
                 from metatwin.control.sequences.run import run_sequence
 
                 summary.update(run_sequence(scn, plant_backend, measure, model, feasible, sample, log, sink,
-                                            progress))
+                                            progress, video))
             for name in () if scn.sequence is not None else scn.controllers:
                 plant_backend.reset()
                 log.target(name, target)

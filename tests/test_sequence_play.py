@@ -138,7 +138,8 @@ def test_a_sequence_runs_through_metatwin_run(tmp_path):
     path = _scenario(tmp_path, 'generator = "file"\nfile = "frames.json"\nduration_s = 0.1')
     out = tmp_path / "run"
     res = subprocess.run([sys.executable, "-m", "metatwin.control.cli", "run", str(path), "--json", "--out",
-                          str(out), "--quiet", "--set", "model.sweep_points=2", "--set", "sim.motion_dt_ms=1.0"],
+                          str(out), "--quiet", "--set", "model.sweep_points=2", "--set", "sim.motion_dt_ms=1.0",
+                          "--video", str(tmp_path / "clip.mp4")],
                          capture_output=True, text=True,
                          timeout=600)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -153,3 +154,15 @@ def test_a_sequence_runs_through_metatwin_run(tmp_path):
 
     rows = [r for r in read_rrd(out / "run.rrd") if r.entity == "/sequence/metrics/max_error"]
     assert len(rows) == 3 and all("time" in r.times for r in rows)
+    import cv2
+
+    clip = cv2.VideoCapture(str(tmp_path / "clip.mp4"))  # rendered twin | target | error map
+    assert clip.get(cv2.CAP_PROP_FRAME_COUNT) == 3 and clip.get(cv2.CAP_PROP_FRAME_WIDTH) == 960
+    assert seq["video"] == str(tmp_path / "clip.mp4")
+
+
+def test_video_is_refused_without_a_sequence(capsys):
+    from metatwin.control.cli import main
+
+    assert main(["run", str(ROOT / "scenarios" / "4x4_baseline.toml"), "--video", "x.mp4"]) == 2
+    assert "--video: " in capsys.readouterr().err and not Path("x.mp4").exists()

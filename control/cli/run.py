@@ -29,6 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario key, e.g. --set target.shape=saddle (repeatable)")
     run.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    run.add_argument("--video", default=None, metavar="FILE.mp4",
+                     help="a sequence's side-by-side clip: rendered twin | target | error map")
     run.set_defaults(func=_run)
 
     bench = sub.add_parser("bench", help="benchmarks of each part")
@@ -63,7 +65,8 @@ def _run(args: argparse.Namespace) -> int:
     scn = load_scenario(args.scenario, parse_assignments(args.set))
     out = run_scenario(scn, backend=args.backend, rig_address=args.rig,
                        out_dir=Path(args.out) if args.out else None,
-                       progress=None if args.quiet else sys.stderr, pause=ask_operator)
+                       progress=None if args.quiet else sys.stderr, pause=ask_operator,
+                       video=Path(args.video) if args.video else None)
     if args.json:
         print(json.dumps({**out.summary, "rrd": str(out.rrd)}, indent=1))
     elif "sequence" in out.summary:
@@ -76,6 +79,8 @@ def _run(args: argparse.Namespace) -> int:
         worst = max(out.summary["frames"], key=lambda f: f["best_feasible_max_error"])
         print(f"  hardest frame to reach: t = {worst['t_s']:.3f} s, best feasible max |e| "
               f"{100 * worst['best_feasible_max_error']:.2f}% L")
+        if "video" in q:
+            print(f"video: {q['video']}")
         print(f"recording: {out.rrd}")
         return 0
     else:
