@@ -1,7 +1,7 @@
 """A sequence's side-by-side clip (``metatwin run SEQ.toml --video FILE.mp4``).
 
-Each capture becomes one video frame of three panels: the rendered twin (the left camera's
-image), the target surface at the capture's instant and the error map of the measured surface
+Each capture becomes one video frame of three panels: the rendered twin (the middle of the left
+camera's image, at the panel's 4:3), the target surface at the capture's instant and the error map of the measured surface
 against it, both interpolated over the sample (:func:`metatwin.control.report.interpolate`) and
 coloured on fixed scales (the target by the sequence's peak displacement, the error on
 +-5% of L), with the time and the max |e| written on them. OpenCV's VideoWriter writes it
@@ -52,7 +52,11 @@ class SequenceVideo:
             valid: NDArray[np.bool_], t_s: float, max_abs_error: float) -> None:
         """One capture: the rendered image (H, W, 3) RGB, the target and the measured node
         displacements (K,) (mm; invalid nodes take the target's value), the instant and the max |e|."""
-        cam = cv2.resize(cv2.cvtColor(np.asarray(image_rgb), cv2.COLOR_RGB2BGR), PANEL, interpolation=cv2.INTER_AREA)
+        img = np.asarray(image_rgb)
+        h, w = img.shape[:2]
+        keep = min(w, h * PANEL[0] // PANEL[1])  # the middle of the view at the panel's aspect
+        img = img[:, (w - keep) // 2:(w + keep) // 2]
+        cam = cv2.resize(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), PANEL, interpolation=cv2.INTER_AREA)
         _, _, zt = interpolate(self.sample, np.asarray(target_mm, dtype=float))
         _, _, zm = interpolate(self.sample, np.where(valid, measured_mm, target_mm))
         target = _heat(zt, self.scale_mm)
