@@ -3,9 +3,9 @@
 Each capture becomes one video frame of three panels: the rendered twin (the middle of the left
 camera's image, at the panel's 4:3), the target surface at the capture's instant and the error
 map of the measured surface against it, both interpolated over the sample
-(:func:`metatwin.control.report.interpolate`) and coloured on fixed scales (the target by the sequence's peak displacement, the error on
-+-5% of L), with the time and the max |e| written on them. OpenCV's VideoWriter writes it
-(``mp4v``) at the sequence's frame rate.
+(:func:`metatwin.control.report.interpolate`) and coloured on fixed scales (the target by the
+sequence's peak displacement, the error on +-5% of L), with the time and the max |e| written on
+them. OpenCV's VideoWriter writes it (``mp4v``) at the sequence's frame rate.
 """
 
 from __future__ import annotations
