@@ -126,6 +126,7 @@ def test_corotational_step_response_ends_on_the_static_equilibrium_and_rises_wit
     assert r.rise90_ms <= 70.0 and r.settle5_ms <= 70.0
 
 
+@pytest.mark.slow  # ~9 s: two full step responses
 def test_corotational_step_response_does_not_depend_on_the_time_step():
     s = get_sample("2x2-nonlinear")
     from metatwin.twin.statics.corot_solver import build_corot
