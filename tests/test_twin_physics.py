@@ -102,7 +102,7 @@ def test_magnet_field_centre_and_shift():
     assert abs(np.linalg.norm(b1) - 0.224) > 0.01  # a displaced sample sees another field
 
 
-@pytest.mark.slow  # ~11 s: a linear fit on 90 settles
+@pytest.mark.slow  # ~11 s: a linear fit on 30 random drives and a response curve
 def test_the_2x2_nonlinear_sample_stiffens_and_defeats_a_linear_fit():
     """The linearity check, on the default (corotational) model: u = C V fitted on random
     drives leaves a clearly larger error on the 2x2 than on the 4x4 (2.0% of L, slow test below);
