@@ -166,3 +166,26 @@ def test_video_is_refused_without_a_sequence(capsys):
 
     assert main(["run", str(ROOT / "scenarios" / "4x4_baseline.toml"), "--video", "x.mp4"]) == 2
     assert "--video: " in capsys.readouterr().err and not Path("x.mp4").exists()
+
+
+def test_closed_mode_corrects_each_frame_at_rest_before_playing(tmp_path):
+    """``sequence.mode = "closed"``: every frame is first corrected at rest by the Broyden loop
+    (its evaluations logged under ``closed``), and the corrected schedule's static errors are no
+    worse than the open plan's."""
+    from metatwin.control.run import run_scenario
+
+    _frames_file(tmp_path, amp_mm=0.4)
+    path = _scenario(tmp_path, 'generator = "file"\nfile = "frames.json"\nduration_s = 0.1\ncompensate_lag = false')
+    common = {"model.sweep_points": "2", "sim.motion_dt_ms": "1.0"}
+    runs = {}
+    for mode in ("open", "closed"):
+        model = {"model.file": str(tmp_path / "open" / "coupling.json")} if mode == "closed" else {}
+        scn = load_scenario(path, {**common, **model, "sequence.mode": mode, "sequence.evaluations_per_frame": "3"})
+        runs[mode] = run_scenario(scn, out_dir=tmp_path / mode, progress=None).summary
+    static = {m: [f["static_max_abs_error"] for f in runs[m]["frames"]] for m in runs}
+    assert runs["closed"]["sequence"]["mode"] == "closed"
+    assert max(static["closed"]) <= max(static["open"]) + 1e-4
+    from metatwin.control.rrd import read_rrd
+
+    closed = [r for r in read_rrd(tmp_path / "closed" / "run.rrd") if r.entity == "/closed/metrics/max_error"]
+    assert 3 <= len(closed) <= 3 * 3  # at most evaluations_per_frame a frame
