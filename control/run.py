@@ -170,8 +170,8 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
         check_backend(scn, backend, rig_address)
     if video is not None and scn.sequence is None:
         raise ConfigError(f"--video: {scn.path} has no [sequence]; allowed: a sequence scenario")
-    if scn.sequence is not None and backend != "twin":
-        raise ConfigError(f"{scn.path}: a [sequence] plays in time on the twin's clock; allowed: --backend twin")
+    if scn.sequence is not None and backend == "rig":
+        raise ConfigError(f"{scn.path}: a [sequence] plays on the twin's clock; allowed: --backend twin or hil")
     step = operator_step(scn, backend)
     if step and pause is None:
         raise ConfigError(f"{scn.path}: the perturbation is the operator's on the rig ({step}); "

@@ -111,3 +111,17 @@ def check_limits(
             f"{limits.max_current_ma} mA limit"
         )
     return v
+
+
+@runtime_checkable
+class Clocked(Protocol):
+    """A backend that also runs on a clock (the twin, and HIL in front of it): ``apply_timed``
+    switches the volts now (checked as ``apply``) and the device moves towards its new state as
+    ``advance(dt_ms)`` lets device time pass; ``static_dz_mm`` is the (K,) node displacement (mm)
+    of the static state under the last volts. A sequence plays on it."""
+
+    def apply_timed(self, volts: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+    def advance(self, dt_ms: float) -> None: ...
+
+    def static_dz_mm(self) -> NDArray[np.float64]: ...

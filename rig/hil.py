@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from metatwin.core.backend import Backend, Frame, Limits
+from metatwin.core.backend import Backend, Clocked, Frame, Limits
 from metatwin.core.errors import ConfigError, DeviceError
 from metatwin.rig.amplifier import Amplifier, load_config
 from metatwin.rig.backend import CAMERA_KEYS, LINK_KEYS, client_options, refuse_unknown
@@ -54,6 +54,7 @@ class HilBackend:
         self.close_plant = close_plant
         self.resends = 0
         self._closed = False
+        self._timed = False  # whether the plant runs on its clock (apply_timed) since the last reset
         self._volts = self._drive(client.safe())
 
     @property
@@ -71,11 +72,33 @@ class HilBackend:
         return self.amplifier.to_volts(list(ack.outputs))
 
     def _drive(self, ack: Ack) -> NDArray[np.float64]:
-        return np.asarray(self.plant.apply(self.plant_volts(ack)), dtype=float)
+        volts = self.plant_volts(ack)
+        if self._timed:
+            return np.asarray(self.plant.apply_timed(volts), dtype=float)  # type: ignore[attr-defined]
+        return np.asarray(self.plant.apply(volts), dtype=float)
 
     def apply(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
         self._volts = self._drive(self.client.set_volts(volts))
         return self._volts.copy()
+
+    # ----- on a clock, where the plant runs on one (the twin: core.backend.Clocked) ----------------
+    def apply_timed(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Send ``volts`` down the rig path now; the volts the emulated outputs give switch the
+        plant on its clock (:class:`~metatwin.core.backend.Clocked`)."""
+        if not isinstance(self.plant, Clocked):
+            raise ConfigError("hil: the plant does not run on a clock (apply_timed, advance)")
+        self._timed = True
+        self._volts = self._drive(self.client.set_volts(volts))
+        return self._volts.copy()
+
+    def advance(self, dt_ms: float) -> None:
+        if isinstance(self.plant, Clocked):
+            self.plant.advance(dt_ms)
+
+    def static_dz_mm(self) -> NDArray[np.float64]:
+        if not isinstance(self.plant, Clocked):
+            raise ConfigError("hil: the plant does not run on a clock (apply_timed, advance)")
+        return self.plant.static_dz_mm()
 
     def capture(self) -> Frame:
         if not self.client.holding():
@@ -84,6 +107,7 @@ class HilBackend:
         return self.plant.capture()
 
     def reset(self) -> None:
+        self._timed = False
         ack = self.client.safe()
         self.plant.reset()
         volts = self.plant_volts(ack)  # the calibration's safe volts (0 V with the shipped table)

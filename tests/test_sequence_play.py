@@ -189,3 +189,23 @@ def test_closed_mode_corrects_each_frame_at_rest_before_playing(tmp_path):
 
     closed = [r for r in read_rrd(tmp_path / "closed" / "run.rrd") if r.entity == "/closed/metrics/max_error"]
     assert 3 <= len(closed) <= 3 * 3  # at most evaluations_per_frame a frame
+
+
+@pytest.mark.slow  # ~17 s: the same sequence twice, once through the emulated rig server
+def test_a_sequence_plays_through_hil_as_on_the_twin(tmp_path):
+    """``--backend hil``: the schedule travels the rig's client, server and emulated PCA9685 (12-bit
+    duties) before it switches the twin on its clock; the frames match the twin run's within
+    0.5% of L."""
+    from metatwin.control.run import run_scenario
+
+    _frames_file(tmp_path, amp_mm=0.4)
+    path = _scenario(tmp_path, 'generator = "file"\nfile = "frames.json"\nduration_s = 0.1')
+    runs = {}
+    for backend in ("twin", "hil"):
+        model = {"model.file": str(tmp_path / "twin" / "coupling.json")} if backend == "hil" else {}
+        scn = load_scenario(path, {"model.sweep_points": "2", "sim.motion_dt_ms": "1.0", **model})
+        runs[backend] = run_scenario(scn, backend=backend, out_dir=tmp_path / backend, progress=None).summary
+    twin, hil = (runs[b]["frames"] for b in ("twin", "hil"))
+    assert len(hil) == len(twin) == 3
+    for a, b in zip(twin, hil, strict=True):
+        assert abs(a["max_abs_error"] - b["max_abs_error"]) < 0.005

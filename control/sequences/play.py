@@ -14,7 +14,8 @@ measurements, by the Broyden loop seeded with the coupling model (at most
 carried to the next).
 
 **Playback** (:func:`play`): the volts switch on the twin's clock every frame period
-(:meth:`metatwin.twin.backend.TwinBackend.apply_timed`); between switches the twin integrates
+(:meth:`metatwin.twin.backend.TwinBackend.apply_timed`; with HIL they travel the rig's code path
+first, :class:`~metatwin.rig.hil.HilBackend`); between switches the twin integrates
 its dynamics (the corotational Newmark integrator); the cameras capture once a frame, just before
 the next switch, through the measurement of the run (the stereo pipeline or ground truth), and
 every capture is scored against the target at its instant. ``static_max_abs_error`` is the
@@ -37,6 +38,7 @@ from metatwin.control.evaluate import Evaluation, MeasuredPlant, Sink, score
 from metatwin.control.feasible import FeasibleSet
 from metatwin.control.inverse import solve_inverse
 from metatwin.control.measurement import Measure
+from metatwin.core.backend import Clocked
 from metatwin.core.errors import ConfigError
 
 __all__ = ["FrameRecord", "Plan", "correct", "lag_ms", "plan", "play", "quantise_v"]
@@ -117,8 +119,8 @@ def play(twin: Any, volts: F64, fps: float, measure: Measure, target_at: Callabl
     wall time of the dynamics (s: the switches and the integration, captures and measurements
     excluded). ``target_at(t_s)``: the target (K,) (mm) at an instant; ``on_time(t_s, target)``
     is called before each capture (the recording's time)."""
-    if not hasattr(twin, "apply_timed"):
-        raise ConfigError("a sequence plays in time on the twin (--backend twin)")
+    if not isinstance(twin, Clocked):
+        raise ConfigError("a sequence plays on a clocked backend: the twin (--backend twin) or HIL (--backend hil)")
     period_ms = 1000.0 / fps
     records: list[FrameRecord] = []
     dynamics_s = 0.0
