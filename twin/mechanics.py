@@ -15,6 +15,7 @@ listing the known ones. A new model joins with the :func:`register` decorator.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
@@ -22,12 +23,12 @@ from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from metatwin.core.errors import ConfigError
+from metatwin.core.errors import ConfigError, DeviceError
 from metatwin.core.samples import Sample
 from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.statics.chord import ChordLaw
 from metatwin.twin.statics.pieces import PIECE_MM
-from metatwin.twin.statics.solver import StaticResult, TangentCache
+from metatwin.twin.statics.solver import StaticResult, TangentCache, build_reduced, solve_static
 
 if TYPE_CHECKING:
     from metatwin.twin.dynamics import Damping, Response
@@ -169,9 +170,6 @@ class Corotational:
         and where that too stalls by the damped dynamics of the step to rest
         (:func:`~metatwin.twin.dynamics_corot.rest_after_step`, ``settled_by = "dynamics"``),
         polished to the stable equilibrium there. The sample always ends somewhere."""
-        import dataclasses
-
-        from metatwin.core.errors import DeviceError
         from metatwin.twin.dynamics_corot import rest_after_step
         from metatwin.twin.statics import corot_solver
 
@@ -205,15 +203,11 @@ class Superelement:
 
     def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
               point_masses: tuple[tuple[str, float, float], ...]) -> Any:
-        from metatwin.twin.statics.solver import build_reduced
-
         return build_reduced(sample, field_spec, cut=cut, point_masses=point_masses, node_joint=sim.node_joint,
                              ds_mm=sim.ds_mm, gravity=sim.gravity, chord_law=sim.chord_law())
 
     def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
                cache: TangentCache | None) -> StaticResult:
-        from metatwin.twin.statics.solver import solve_static
-
         return solve_static(model, beam_current_ma, q0, tol_mm=tol_mm, cache=cache)
 
     def step_response(self, model: Any, current_from_ma: F64, current_to_ma: F64, duration_ms: float,
