@@ -290,7 +290,7 @@ def parse_config(data: dict[str, Any], source: str) -> RigConfig:
 def load_config(path: str | Path | None = None) -> RigConfig:
     """Parse a rig calibration file; ``None`` loads the default shipped in ``rig/``."""
     if path is None:
-        ref = resources.files("rig").joinpath(DEFAULT_CALIBRATION)
+        ref = resources.files("metatwin.rig").joinpath(DEFAULT_CALIBRATION)
         text, source = ref.read_text(encoding="utf-8"), f"rig/{DEFAULT_CALIBRATION}"
     else:
         p = Path(path)

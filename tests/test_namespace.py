@@ -38,6 +38,8 @@ def test_python_control_and_metatwin_control_live_side_by_side(tmp_path):
     code = (
         "import importlib.util, json\n"
         "import metatwin.control, metatwin.control.run, metatwin.control.cli.main\n"
+        "from metatwin.rig.amplifier import load_config\n"
+        "load_config(None)\n"  # the calibration shipped inside the package
         "from metatwin.control import load_scenario, run_scenario\n"
         "spec = importlib.util.find_spec('control')\n"
         "info = {'ours': metatwin.control.__file__, 'control': spec.origin if spec else None}\n"
