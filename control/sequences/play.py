@@ -9,9 +9,8 @@ capture is taken (one frame period after the switch, when the cameras and the sc
 rate), so the shape the cameras see is the one the target has then.
 
 **Closed mode** (:func:`correct`): each frame's volts are first corrected at rest from
-measurements, by the Broyden loop seeded with the coupling model (at most
-``evaluations_per_frame`` measured evaluations a frame, the last frame's volts and Jacobian
-carried to the next).
+measurements by the Broyden loop, seeded with the coupling model's C and started from the frame's
+planned volts, at most ``evaluations_per_frame`` measured evaluations a frame.
 
 **Playback** (:func:`play`): the volts switch on the twin's clock every frame period
 (:meth:`metatwin.twin.backend.TwinBackend.apply_timed`; with HIL they travel the rig's code path
