@@ -103,6 +103,7 @@ def test_set_cuts_beams_by_name(capsys):
     assert max(abs(b["current_mA"]) for b in beams.values()) > 1.0
 
 
+@pytest.mark.slow  # ~15 s: the bench's drives on the 4x4 and the 8x8, both models
 def test_bench_twin_json_has_its_named_keys(capsys):
     """``metatwin bench twin --json`` (here one drive per size: a smoke test, not a timing)
     prints the settle-time medians (``settle_warm_4x4_s``, ...) and says which kernels ran."""
