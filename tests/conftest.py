@@ -11,8 +11,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 if "validation" not in sys.modules:
-    _here = Path(__file__).resolve().parent
-    _pkg = next(p for p in (_here.parent / "validation", _here.parent) if (p / "fidelity.py").is_file())
+    _pkg = Path(__file__).resolve().parents[1] / "validation"
     _spec = importlib.util.spec_from_file_location("validation", _pkg / "__init__.py",
                                                    submodule_search_locations=[str(_pkg)])
     sys.modules["validation"] = importlib.util.module_from_spec(_spec)
