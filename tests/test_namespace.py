@@ -32,6 +32,17 @@ def test_the_distribution_provides_only_metatwin():
         assert importlib.util.find_spec(f"metatwin.{folder}") is not None
 
 
+def test_every_package_folder_is_in_the_distribution():
+    """A regular (not editable) install ships only the listed packages: each folder with an
+    ``__init__.py`` under core/, twin/, rig/ and control/ must be listed in pyproject.toml."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {"metatwin." + ".".join(init.parent.relative_to(ROOT).parts)
+             for folder in ("core", "twin", "rig", "control") for init in (ROOT / folder).rglob("__init__.py")}
+    assert found - listed == set()
+
+
 def test_python_control_and_metatwin_control_live_side_by_side(tmp_path):
     """With python-control installed (CI installs it), ``import control`` is python-control and
     ``import metatwin.control`` is ours; without it, ``import control`` finds nothing of ours."""
