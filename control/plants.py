@@ -34,7 +34,7 @@ def limits_of(scn: Scenario) -> Limits:
 
 def scenario_feasible_set(scn: Scenario) -> FeasibleSet:
     """Bounds and current limit on the intact network and, with cut beams, on the cut one too."""
-    sample = get_sample(scn.sample)
+    sample = scn.sample_spec()
     mats = [build_network(sample).current_matrix]
     if scn.perturbation.cut:
         mats.append(build_network(sample, cut=scn.perturbation.cut).current_matrix)
@@ -48,14 +48,15 @@ def _camera(scn: Scenario, sample: Sample) -> Any:
 
 
 def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
-    """The twin of the scenario's sample, with (plant) or without (reference) its perturbation."""
+    """The twin of the scenario's sample (its materials included), with (plant) or without
+    (reference) its perturbation."""
     try:
         from metatwin.twin.actuation.field import FieldSpec
         from metatwin.twin.backend import open_twin
         from metatwin.twin.perturb import Perturbation
     except ImportError as exc:
         raise ConfigError(f"backend 'twin' is not available ({exc})") from None
-    sample = get_sample(scn.sample)
+    sample = scn.sample_spec()
     f = scn.field
     pose = (f.dx_mm, f.dy_mm, f.dtheta_deg) if perturbed else (0.0, 0.0, 0.0)
     field = FieldSpec(tesla=f.tesla, angle_deg=f.angle_deg, model=f.model,

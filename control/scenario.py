@@ -21,6 +21,9 @@ line naming the file, the key, the bad value and what is allowed. The layout::
     [camera]       overrides of metatwin.twin.cameras.CameraSpec (passed through, checked by the twin)
     [hil]          keyword options of metatwin.rig.hil.open_hil
     [sim]          overrides of metatwin.twin.mechanics.SimSpec, e.g. model = "corot" (checked here)
+    [pi] [au] [serpentine]  the sample's materials and beam shape (metatwin.core.samples), e.g.
+                   pi.young_gpa, pi.thickness_um, au.resistivity_ohm_m, serpentine.width_mm: the
+                   sample as made, so plant and reference twin both have them (checked here)
     [sequence]     a target in time instead of [target]: fps, duration_s, generator, params, mode, ...
                    (metatwin.control.sequences.config)
 """
@@ -28,6 +31,7 @@ line naming the file, the key, the bad value and what is allowed. The layout::
 from __future__ import annotations
 
 import dataclasses
+import json
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +44,7 @@ from metatwin.control.sequences.config import Sequence, parse_sequence
 from metatwin.control.targets import shape_names
 from metatwin.core.errors import ConfigError
 from metatwin.core.overrides import apply_overrides
-from metatwin.core.samples import PRESETS, get_sample
+from metatwin.core.samples import PRESETS, Sample, get_sample
 from metatwin.twin.mechanics import SimSpec
 
 CONTROLLERS = ("model", "experiment", "hybrid", "broyden")
@@ -137,6 +141,11 @@ class Scenario:
     hil: tuple[tuple[str, Any], ...] = ()
     sim: tuple[tuple[str, Any], ...] = ()
     sequence: Sequence | None = None
+    material: tuple[tuple[str, Any], ...] = ()
+
+    def sample_spec(self) -> Sample:
+        """The scenario's sample: its preset with the ``[pi]``, ``[au]`` and ``[serpentine]`` keys."""
+        return apply_overrides(get_sample(self.sample), dict(self.material), source=f"{self.path} [pi/au/serpentine]")
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved scenario (every default filled in), JSON-ready."""
@@ -146,6 +155,10 @@ class Scenario:
         out["hil"] = dict(self.hil)
         out["sim"] = dict(self.sim)
         out["sequence"] = None if seq is None else seq.to_dict()
+        del out["material"]
+        for key, value in self.material:
+            section, _, leaf = key.partition(".")
+            out.setdefault(section, {})[leaf] = value
         return out
 
     @property
@@ -161,19 +174,27 @@ SECTIONS: dict[str, type] = {
     "experiment": ExperimentConfig, "broyden": BroydenConfig,
 }
 PASS_THROUGH = ("camera", "hil", "sim")
+MATERIAL = ("pi", "au", "serpentine")
 
 
 def load_scenario(path: str | Path, overrides: dict[str, str] | None = None) -> Scenario:
-    """Read, override and check the scenario file ``path``; see the module doc for the layout."""
+    """Read, override and check the scenario file ``path``; see the module doc for the layout.
+
+    A ``.json`` file is a run folder's resolved ``scenario.json``: the same run again."""
     src = Path(path)
     try:
-        raw = tomllib.loads(src.read_text())
+        text = src.read_text()
     except FileNotFoundError:
         raise ConfigError(f"{src}: no such scenario file") from None
     except OSError as exc:
         raise ConfigError(f"{src}: cannot read ({exc.strerror})") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{src}: not valid TOML ({exc})") from None
+    if src.suffix == ".json":
+        raw = _resolved_tables(text, src)
+    else:
+        try:
+            raw = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"{src}: not valid TOML ({exc})") from None
     source = str(src)
     if overrides:
         source = f"{src} (with --set)"
@@ -182,10 +203,24 @@ def load_scenario(path: str | Path, overrides: dict[str, str] | None = None) -> 
     return build_scenario(raw, source, src)
 
 
+def _resolved_tables(text: str, src: Path) -> dict[str, Any]:
+    """The tables of a run folder's resolved ``scenario.json`` (:meth:`Scenario.to_dict`)."""
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{src}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{src}: expected a resolved scenario (a JSON object), got {type(raw).__name__}")
+    raw.pop("path", None)
+    if isinstance(raw.get("sequence"), dict):
+        raw["sequence"].pop("n_frames", None)  # derived from fps and duration_s
+    return {k: v for k, v in raw.items() if v is not None}
+
+
 def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     """Check the parsed tables ``raw`` (see :func:`load_scenario`)."""
     top_keys = {f.name for f in dataclasses.fields(TopConfig)}
-    known = top_keys | set(SECTIONS) | set(PASS_THROUGH) | {"sequence"}
+    known = top_keys | set(SECTIONS) | set(PASS_THROUGH) | set(MATERIAL) | {"sequence"}
     for key in raw:
         if key not in known:
             raise ConfigError(f"{source}: unknown key '{key}'; allowed keys are: {', '.join(sorted(known))}")
@@ -200,7 +235,13 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
         if not isinstance(table, dict):
             raise ConfigError(f"{source}: '{name}' must be a table, got {table!r}")
         passthrough[name] = tuple(sorted(table.items()))
-    sample = get_sample(top.sample)
+    material: list[tuple[str, Any]] = []
+    for name in MATERIAL:
+        table = raw.get(name, {})
+        if not isinstance(table, dict):
+            raise ConfigError(f"{source}: '{name}' must be a table, got {table!r}")
+        material.extend((f"{name}.{k}", v) for k, v in sorted(table.items()))
+    sample = apply_overrides(get_sample(top.sample), dict(material), source=source)
     beams = {b.name for b in sample.beams}
     pert: PerturbationConfig = sec["perturbation"]
     for key, names in (("perturbation.mass_beam", (pert.mass_beam,) if pert.mass_beam else ()),
@@ -230,7 +271,7 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     return Scenario(
         str(path), top.name or path.stem, top.description, top.sample, top.seed, top.controllers,
         sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
-        passthrough["camera"], passthrough["hil"], passthrough["sim"], sequence,
+        passthrough["camera"], passthrough["hil"], passthrough["sim"], sequence, tuple(material),
     )
 
 

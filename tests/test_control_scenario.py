@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -112,3 +113,36 @@ def test_sim_table_selects_the_twin_model_and_bad_sim_keys_name_the_file(tmp_pat
         load_scenario(BASE, {"sim.bogus": "1"})
     with pytest.raises(ConfigError, match=r"\[sim\]: sim.model must be one of 'corot', 'superelement', got 'fem'"):
         load_scenario(BASE, {"sim.model": "fem"})
+
+
+def test_material_tables_set_the_sample_as_made_and_bad_keys_name_the_file(tmp_path):
+    from metatwin.control.plants import scenario_feasible_set
+
+    scn = load_scenario(SCENARIOS / "4x4_baseline.toml",
+                        {"pi.young_gpa": "3.1", "pi.thickness_um": "8", "au.resistivity_ohm_m": "5.8e-8"})
+    sample = scn.sample_spec()
+    assert (sample.pi.young_gpa, sample.pi.thickness_um, sample.au.resistivity_ohm_m) == (3.1, 8.0, 5.8e-8)
+    resolved = scn.to_dict()
+    assert resolved["pi"] == {"thickness_um": 8, "young_gpa": 3.1} and resolved["au"] == {"resistivity_ohm_m": 5.8e-8}
+    (tmp_path / "scenario.json").write_text(json.dumps(resolved))
+    again = load_scenario(tmp_path / "scenario.json")
+    assert again.sample_spec() == sample and again.to_dict() == {**resolved, "path": again.path}
+    # twice the resistivity halves the current per volt: the feasible set sees the sample as made
+    nominal = scenario_feasible_set(load_scenario(SCENARIOS / "4x4_baseline.toml"))
+    assert scenario_feasible_set(scn).current_matrix_ma_per_v == pytest.approx(
+        nominal.current_matrix_ma_per_v / 2, rel=1e-9)
+    with pytest.raises(ConfigError, match=r"4x4_baseline.toml \(with --set\).*unknown key 'pi.young'"):
+        load_scenario(SCENARIOS / "4x4_baseline.toml", {"pi.young": "3"})
+    with pytest.raises(ConfigError, match=r"pi.thickness_um must be a positive"):
+        load_scenario(SCENARIOS / "4x4_baseline.toml", {"pi.thickness_um": "-1"})
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in SCENARIOS.glob("*.toml")))
+def test_a_resolved_scenario_json_loads_as_the_same_scenario(tmp_path, name):
+    scn = load_scenario(SCENARIOS / name)
+    (tmp_path / "scenario.json").write_text(json.dumps(scn.to_dict()))
+    again = load_scenario(tmp_path / "scenario.json")
+    assert again.to_dict() == {**scn.to_dict(), "path": again.path}
+    (tmp_path / "bad.json").write_text("[1]")
+    with pytest.raises(ConfigError, match=r"bad.json: expected a resolved scenario"):
+        load_scenario(tmp_path / "bad.json")

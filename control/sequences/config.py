@@ -16,6 +16,7 @@ generator's own keys (``sequence.params.<key>``).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -140,7 +141,7 @@ def parse_sequence(table: Any, source: str, path: Path, sample: Sample) -> Seque
             raise ConfigError(f"{source}: key 'sequence.params' is set; allowed: none for generator 'file'")
         fpath = Path(cfg.file) if Path(cfg.file).is_absolute() else path.parent / cfg.file
         t, frames = _read_frames(fpath, sample, source)
-        return Sequence(cfg, None, t, frames)
+        return Sequence(dataclasses.replace(cfg, file=str(fpath)), None, t, frames)
     if cfg.file:
         raise ConfigError(f"{source}: key 'sequence.file' is set with generator '{cfg.generator}'; "
                           "allowed: a file only with generator = \"file\"")
