@@ -13,8 +13,9 @@ Errors are ``e_i = (u_i - u*_i) / L`` (fractions of the sample size L). The loss
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -61,6 +62,12 @@ def score(dz_mm: NDArray[np.float64], valid: NDArray[np.bool_], target_mm: NDArr
 Sink = Callable[[str, Evaluation, Frame], None]
 
 
+class ProbePoolLike(Protocol):
+    """Evaluates groups of volts from a backend's snapshot (:class:`metatwin.control.probes.ProbePool`)."""
+
+    def evaluate(self, state: Any, groups: Sequence[Sequence[NDArray[np.float64]]]) -> list[Any]: ...
+
+
 class MeasuredPlant:
     """A backend seen through the feasible set, a measure callable and a target shape.
 
@@ -70,7 +77,7 @@ class MeasuredPlant:
 
     def __init__(self, backend: Backend, measure: Measure, feasible: FeasibleSet,
                  target_mm: NDArray[np.float64], length_mm: float, *, name: str = "",
-                 sink: Sink | None = None) -> None:
+                 sink: Sink | None = None, probes: ProbePoolLike | None = None) -> None:
         if backend.n_ports != feasible.n_ports:
             raise DeviceError(f"backend has {backend.n_ports} ports, the feasible set {feasible.n_ports}")
         self.backend = backend
@@ -80,6 +87,7 @@ class MeasuredPlant:
         self.length_mm = float(length_mm)
         self.name = name
         self.sink = sink
+        self.probes = probes
         self.history: list[Evaluation] = []
         self._t0 = time.perf_counter()
 
@@ -110,6 +118,42 @@ class MeasuredPlant:
         if self.sink is not None:
             self.sink(self.name, ev, frame)
         return ev
+
+    def evaluate_many(self, groups: Sequence[Sequence[NDArray[np.float64]]], kind: str = "probe") -> list[Evaluation]:
+        """Evaluate groups of volts (P,) as :meth:`evaluate` does, in order. With a probe pool
+        (``probes``, a twin plant), all of them in parallel from the current state (each group
+        in one worker, its points one after the other, each from that state); the plant itself
+        stays where it is. Without one, one after the other on the plant."""
+        if self.probes is None:
+            return [self.evaluate(v, kind) for g in groups for v in g]
+        safe_groups = []
+        for g in groups:
+            safe = []
+            for v in g:
+                requested = np.asarray(v, dtype=float).reshape(-1)
+                p = self.feasible.project(requested)
+                if not self.feasible.is_feasible(p):
+                    raise LimitError(f"{self.name}: projection failed to reach the feasible set; nothing applied")
+                safe.append((requested, p))
+            safe_groups.append(safe)
+        results = self.probes.evaluate(self.backend.snapshot(),  # type: ignore[attr-defined]
+                                       [[p for _, p in g] for g in safe_groups])
+        out = []
+        grey = np.full((8, 8, 3), 128, dtype=np.uint8)
+        for g, res in zip(safe_groups, results, strict=True):
+            for (requested, _), r in zip(g, res, strict=True):
+                valid = r.valid & np.isfinite(r.dz_mm)
+                if not valid.any():
+                    raise DeviceError(f"{self.name}: no node could be measured at evaluation {self.n_evaluations}")
+                e, loss, emax, erms = score(r.dz_mm, valid, self.target_mm, self.length_mm)
+                ev = Evaluation(self.n_evaluations, kind, requested, r.applied_v, r.dz_mm, valid, e, loss, emax,
+                                erms, time.perf_counter() - self._t0, r.truth_dz_mm)
+                self.history.append(ev)
+                out.append(ev)
+                if self.sink is not None:  # a probe's images are never logged: a placeholder frame
+                    t = time.monotonic()
+                    self.sink(self.name, ev, Frame(grey, grey, r.applied_v, t, t, r.truth_mm, r.truth_dz_mm))
+        return out
 
     def best(self, kind: str | None = "iterate") -> Evaluation:
         """The evaluation of lowest loss (among ``kind`` evaluations, or all when None)."""

@@ -38,12 +38,15 @@ from metatwin.core.errors import ConfigError
 class ExperimentConfig:
     """``max_iterations`` SLSQP iterations (Jacobians); stop at ``stop_fraction * f(0)``;
     finite-difference step ``fd_step_v`` (V); SLSQP minimises ``loss_scale * f`` (V^2; 0: the
-    measured ``2 f / |grad f|^2`` at the start, see :func:`loss_scale_from`)."""
+    measured ``2 f / |grad f|^2`` at the start, see :func:`loss_scale_from`); ``workers``: processes
+    measuring an iteration's probes on the twin (0: the machine's cores, at most 4; 1: one after
+    the other on the plant; see :mod:`metatwin.control.probes`)."""
 
     max_iterations: int = 15
     stop_fraction: float = 0.005
     fd_step_v: float = 0.05
     loss_scale: float = 0.0
+    workers: int = 0
 
     def __post_init__(self) -> None:
         if self.max_iterations < 1:
@@ -52,6 +55,8 @@ class ExperimentConfig:
             raise ConfigError(f"experiment.stop_fraction must be in (0, 1), got {self.stop_fraction}")
         if not 0.0 < self.fd_step_v <= 0.5:
             raise ConfigError(f"experiment.fd_step_v must be in (0, 0.5] V, got {self.fd_step_v}")
+        if not 0 <= self.workers <= 64:
+            raise ConfigError(f"experiment.workers must be in 0..64 (0: the machine's cores), got {self.workers}")
         if not (self.loss_scale >= 0.0 and np.isfinite(self.loss_scale)):
             raise ConfigError(f"experiment.loss_scale must be >= 0 (0: measured at the start), got {self.loss_scale}")
 
@@ -130,10 +135,11 @@ def run_experiment(plant: MeasuredPlant, x0: NDArray[np.float64], config: Experi
             raise _Stop(f"{config.max_iterations} iterations")
         n_jac += 1
         grad = np.empty(x.size)
+        pairs = [central_pair(np.asarray(x, dtype=float), j, config.fd_step_v, fs.lower_v, fs.upper_v)
+                 for j in range(x.size)]
+        evs = plant.evaluate_many(pairs, kind="probe")  # in parallel where the plant has a probe pool
         for j in range(x.size):
-            a, b = central_pair(np.asarray(x, dtype=float), j, config.fd_step_v, fs.lower_v, fs.upper_v)
-            ea = plant.evaluate(a, kind="probe")
-            eb = plant.evaluate(b, kind="probe")
+            ea, eb = evs[2 * j], evs[2 * j + 1]
             dv = eb.applied_v[j] - ea.applied_v[j]
             grad[j] = (eb.loss - ea.loss) / dv if abs(dv) > 1e-9 else 0.0
         grads[key] = grad

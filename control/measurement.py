@@ -54,8 +54,21 @@ def truth_measure(frame: Frame) -> Reading:
     return Reading(dz, np.ones(dz.shape, dtype=bool))
 
 
+class StereoMeasure:
+    """``measure(frame)`` of :func:`vision_measure`; ``reference_images``: the averaged flat
+    (left, right) frames it measures against, so another process can measure against the same."""
+
+    def __init__(self, fn: Measure, reference_images: tuple[NDArray[np.uint8], NDArray[np.uint8]]) -> None:
+        self._fn = fn
+        self.reference_images = reference_images
+
+    def __call__(self, frame: Frame) -> ReadingLike:
+        return self._fn(frame)
+
+
 def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, reference_frames: int = 4,
-                   flat_from: Backend | None = None) -> Measure:
+                   flat_from: Backend | None = None,
+                   reference_images: tuple[NDArray[np.uint8], NDArray[np.uint8]] | None = None) -> StereoMeasure:
     """A stereo measure against a flat reference: resets ``flat_from`` (default ``backend``: the
     same device; another twin where the plant's perturbation came after the reference, seen by
     the same cameras), captures ``reference_frames``
@@ -64,7 +77,9 @@ def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, 
     ``metatwin.control.vision``: node displacements (mm) along the sample normal; nodes that are not found,
     found twice, hidden or inconsistent between the views come back invalid. The measure tracks:
     each node is searched within ``track_mm`` of its last valid position first (the flat one at
-    the start and after a loss), then over the whole range where it is lost there."""
+    the start and after a loss), then over the whole range where it is lost there.
+    ``reference_images``: measure against these averaged flat (left, right) frames instead of
+    capturing them (a worker process measuring as its parent does)."""
     try:
         from metatwin.control.vision.calibration import load_calibration
         from metatwin.control.vision.collect import average_images
@@ -76,11 +91,12 @@ def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, 
     if reference_frames < 1:
         raise ConfigError(f"vision measure: reference_frames must be >= 1, got {reference_frames}")
     cal = load_calibration(calibration_path)
-    source = backend if flat_from is None else flat_from
-    source.reset()
-    flats = [source.capture() for _ in range(reference_frames)]
-    ref = make_reference(average_images([f.left for f in flats]), average_images([f.right for f in flats]),
-                         cal, sample)
+    if reference_images is None:
+        source = backend if flat_from is None else flat_from
+        source.reset()
+        flats = [source.capture() for _ in range(reference_frames)]
+        reference_images = (average_images([f.left for f in flats]), average_images([f.right for f in flats]))
+    ref = make_reference(reference_images[0], reference_images[1], cal, sample)
 
     k = len(ref.xyz_mm)
     prior = Measurement(np.zeros(k), ref.xyz_mm.copy(), np.ones(k, dtype=bool), np.zeros(k),
@@ -99,4 +115,4 @@ def vision_measure(backend: Backend, sample: Any, calibration_path: str | Path, 
         prior.xyz_mm[:] = np.where(valid[:, None], xyz, ref.xyz_mm)  # a lost node: back to its flat place
         return Reading(dz, valid)
 
-    return _measure
+    return StereoMeasure(_measure, reference_images)

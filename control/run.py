@@ -40,6 +40,7 @@ from metatwin.control.feasible import FeasibleSet
 from metatwin.control.inverse import InverseResult, solve_inverse
 from metatwin.control.log import RunLog
 from metatwin.control.measurement import Measure
+from metatwin.control.probes import probe_pool_for
 from metatwin.control.report import shape_error
 from metatwin.control.scenario import Scenario
 from metatwin.control.targets import file_target, shape_target, target_summary
@@ -189,6 +190,7 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
                  recording_name=f"{scn.name} on {backend}")
     summary: dict[str, Any] = {"scenario": scn.name, "backend": backend, "sample": sample.name,
                                "target": target_summary(target, sample.length_mm), "controllers": []}
+    pool = None
     try:
         with _Borrowed(plant) if plant is not None else open_plant(scn, backend, rig_address) as plant_backend:
             if reference is None:
@@ -231,6 +233,7 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
             plant_backend.reset()
             plant_backend.capture()  # warm-up (the twin builds its renderer here), so no controller pays it
             sink = _Sinks(log, Progress(progress))
+            pool = probe_pool_for(scn, backend if plant is None else "", measure, cal)
             if scn.sequence is not None:
                 from metatwin.control.sequences.run import run_sequence
 
@@ -241,7 +244,7 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
                 log.target(name, target)
                 log.text(f"{name}: start", name)
                 mp = MeasuredPlant(plant_backend, measure, feasible, target, sample.length_mm,
-                                   name=name, sink=sink)
+                                   name=name, sink=sink, probes=pool if name in ("experiment", "hybrid") else None)
                 res = run_controller(name, mp, scn, model, inverse)
                 row = result_row(res, sample, target)
                 summary["controllers"].append(row)
@@ -249,6 +252,8 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
                          f"{100 * row['max_abs_error']:.2f}% L", name)
                 (folder / "summary.json").write_text(json.dumps(summary, indent=1))
     finally:
+        if pool is not None:
+            pool.close()
         log.close()
     (folder / "summary.json").write_text(json.dumps(summary, indent=1))
     return RunOutput(folder, folder / "run.rrd", summary)

@@ -44,6 +44,17 @@ class SettleStats:
     settled_by: str = "path"
 
 
+@dataclass(frozen=True)
+class TwinState:
+    """A twin at rest: DOF vector ``q`` (mm, rad), the volts (P,) and beam currents (B,, mA) that
+    hold it, and the 0 V node heights ``z_zero_mm`` (K,) its truth is measured from (None: its own)."""
+
+    q: NDArray[np.float64]
+    volts: NDArray[np.float64]
+    current: NDArray[np.float64]
+    z_zero_mm: NDArray[np.float64] | None = None
+
+
 @dataclass
 class TwinBackend:
     """The simulated device behind the :class:`metatwin.core.backend.Backend` contract."""
@@ -60,7 +71,8 @@ class TwinBackend:
         p = self.perturbation
         self.network = build_network(self.sample, cut=p.cut)
         self.mechanics = self.sim.mechanics
-        self.reduced: Any = self.mechanics.build(self.sample, self.field_spec, self.sim, p.cut, p.point_masses)
+        self.reduced: Any = self.mechanics.build(self.sample, self.field_spec, self.sim, p.cut, p.point_masses,
+                                                 p.stiffness_factors)
         zero = np.zeros(len(self.sample.beams))
         self._tangent = TangentCache()
         self._q_ref = self.mechanics.settle(self.reduced, zero, None, tol_mm=self.sim.tol_mm, cache=self._tangent).q
@@ -98,6 +110,21 @@ class TwinBackend:
         self._q, self._volts, self._current = res.q, np.asarray(volts, dtype=float), current
         self.last = SettleStats(res.iterations, time.perf_counter() - t0, res.settled_by)
         return self.last
+
+    def snapshot(self) -> TwinState:
+        """The state a command leaves (at rest): enough for another twin of the same scenario to
+        go on from here (:meth:`restore`), e.g. a worker process probing around it."""
+        return TwinState(self._q.copy(), self._volts.copy(), self._current.copy(),
+                         None if self._z_zero is None else self._z_zero.copy())
+
+    def restore(self, state: TwinState) -> None:
+        """Go to ``state`` (from :meth:`snapshot` of a twin of the same sample and perturbation)."""
+        if state.q.shape != self._q.shape or state.volts.shape != self._volts.shape:
+            raise ConfigError(f"restore: a state of {state.q.size} DOFs and {state.volts.size} ports does not fit "
+                              f"this twin ({self._q.size} DOFs, {self._volts.size} ports)")
+        self._motion = None
+        self._q, self._volts, self._current = state.q.copy(), state.volts.copy(), state.current.copy()
+        self._z_zero = None if state.z_zero_mm is None else state.z_zero_mm.copy()
 
     # ----- on a clock ---------------------------------------------------------------------------
     def apply_timed(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -170,6 +197,22 @@ class TwinBackend:
         """(K, 3) node positions (sample frame, mm) in the current (displayed) state."""
         u = self._displayed[self.reduced.node_dof]
         return np.c_[self.sample.node_xy_mm, np.zeros(self.sample.n_nodes)] + u
+
+    def node_frames(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The nodes' frames in the current (displayed) state: positions (K, 3) (mm, sample frame)
+        and rotations from the flat reference (K, 3, 3) (:mod:`metatwin.twin.patches`)."""
+        from metatwin.twin.patches import node_rotation_dofs, rotation_matrices
+
+        if not hasattr(self, "_rot_dof"):
+            self._rot_dof = node_rotation_dofs(self.reduced)
+        return self.node_xyz_mm(), rotation_matrices(self._displayed[self._rot_dof])
+
+    def patch_poses(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Centres (K, 3) (mm) and rotations (K, 3, 3) of the node patches' gold faces now (a
+        sample without patches gives the frames where they would sit)."""
+        from metatwin.twin.patches import patch_poses
+
+        return patch_poses(self.sample, *self.node_frames())
 
     def node_dz_mm(self) -> NDArray[np.float64]:
         """(K,) out-of-plane node displacement from the 0 V state (mm), node order (from the heights
