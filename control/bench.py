@@ -1,7 +1,8 @@
 """``metatwin bench control``: timings of the closed loop (benchmarks, not timed tests).
 
 Always: one measured evaluation of the experiment loop and one iteration's 2P + 1 of them on the
-4x4 twin with the stereo pipeline (``eval_cycle_4x4_s``, ``fd_iteration_4x4_s``:
+4x4 twin with the stereo pipeline (``eval_cycle_4x4_s``, ``fd_iteration_4x4_s`` with the probes in
+worker processes, ``fd_iteration_4x4_sequential_s`` without, their ratio ``fd_iteration_4x4_speedup``:
 :func:`evaluation_times`), and the model-driven inverse time (median of ``repeats`` solves, s) for the 4x4 and the 8x8
 with a dome target of 0.1 L, on the coupling C identified on the twin exactly as a run does
 (``lsq``, 3P probes, ground truth; ``model_inverse_<s>_s``), and on the network-only linear model
@@ -80,46 +81,68 @@ def twin_model(sample: Sample) -> LinearModel:
         return identify(plant, fs, sample.name, "lsq", rng=np.random.default_rng(0))
 
 
-def evaluation_times(sample_name: str = "4x4", seed: int = 0) -> dict[str, float]:
+def evaluation_times(sample_name: str = "4x4", seed: int = 0, workers: int = 0) -> dict[str, float]:
     """One experiment-loop iteration's measured evaluations on the twin with the stereo pipeline,
     as a run makes them (:class:`~metatwin.control.evaluate.MeasuredPlant`: project, apply and
     settle, render both 1280x720 cameras with the sensor model, detect, triangulate, score): the
-    line-search point at a random feasible drive and its 2P central-difference probes (0.05 V),
-    in the loop's order. ``eval_cycle_s``: the median evaluation (s); ``fd_iteration_s``: the
-    wall time of the 2P + 1 (s); both after one warm-up iteration."""
+    line-search point at a random feasible drive and its 2P central-difference probes (0.05 V).
+    ``eval_cycle_s``: the median evaluation, one after the other on the plant (s);
+    ``fd_iteration_sequential_s``: the wall time of the 2P + 1 so (s); ``fd_iteration_s``: the
+    same iteration as the loop runs it by default, its probes in ``workers`` processes
+    (0: :func:`~metatwin.control.probes.default_workers`; :mod:`metatwin.control.probes`), pool
+    start-up excluded (a run opens it once). Each after one warm-up iteration."""
     import tempfile
 
     from metatwin.control.evaluate import MeasuredPlant
     from metatwin.control.experiment import central_pair
     from metatwin.control.measurement import vision_measure
+    from metatwin.control.plants import open_twin_for, scenario_feasible_set
+    from metatwin.control.probes import ProbePool, default_workers
+    from metatwin.control.scenario import build_scenario
     from metatwin.control.vision.calibration import save_calibration
     from metatwin.control.vision.twin_source import ideal_calibration
     from metatwin.core.network import random_drive
-    from metatwin.twin.backend import open_twin
     from metatwin.twin.cameras import default_camera
 
     sample = get_sample(sample_name)
+    scn = build_scenario({"sample": sample_name, "seed": seed}, "bench control", Path(f"bench-{sample_name}.toml"))
     a = build_network(sample).current_matrix
-    fs = feasible_set(Limits(), [a])
-    camera = default_camera(sample)
-    with tempfile.TemporaryDirectory() as tmp, open_twin(sample, camera=camera, seed=seed) as twin:
+    fs = scenario_feasible_set(scn)
+    n_workers = workers or default_workers()
+    target = shape_target(sample, "dome", 0.1)
+    base0 = fs.project(random_drive(np.random.default_rng(seed), a))
+    with tempfile.TemporaryDirectory() as tmp, open_twin_for(scn, perturbed=True) as twin:
         cal = Path(tmp) / "calibration.yml"
-        save_calibration(cal, ideal_calibration(camera))
+        save_calibration(cal, ideal_calibration(default_camera(sample)))
         measure = vision_measure(twin, sample, cal)
-        plant = MeasuredPlant(twin, measure, fs, shape_target(sample, "dome", 0.1), sample.length_mm)
-        base = fs.project(random_drive(np.random.default_rng(seed), a))
-        walls, each = [], []
-        for _ in range(2):  # (the first is a warm-up: renderer, buffers, the jump to the base drive)
-            points = [base] + [p for j in range(sample.n_ports) for p in central_pair(base, j, 0.05, 0.0, 4.0)]
-            t0 = time.perf_counter()
-            for x in points:
-                t1 = time.perf_counter()
-                plant.evaluate(x, kind="probe")
-                each.append(time.perf_counter() - t1)
-            walls.append(time.perf_counter() - t0)
-            base = fs.project(base + np.random.default_rng(seed + 1).uniform(-0.05, 0.05, sample.n_ports))
-    n = 2 * sample.n_ports + 1
-    return {"eval_cycle_s": statistics.median(each[n:]), "fd_iteration_s": walls[-1], "evaluations": float(n)}
+
+        def iterations(plant: MeasuredPlant) -> tuple[list[float], list[float]]:
+            walls, each, base = [], [], base0
+            for _ in range(2):  # (the first is a warm-up: renderer, buffers, the jump to the base drive)
+                pairs = [central_pair(base, j, 0.05, 0.0, 4.0) for j in range(sample.n_ports)]
+                t0 = time.perf_counter()
+                plant.evaluate(base)
+                each.append(time.perf_counter() - t0)
+                if plant.probes is None:
+                    for x in (p for pair in pairs for p in pair):
+                        t1 = time.perf_counter()
+                        plant.evaluate(x, kind="probe")
+                        each.append(time.perf_counter() - t1)
+                else:
+                    plant.evaluate_many(pairs)
+                walls.append(time.perf_counter() - t0)
+                base = fs.project(base + np.random.default_rng(seed + 1).uniform(-0.05, 0.05, sample.n_ports))
+            return walls, each
+
+        walls, each = iterations(MeasuredPlant(twin, measure, fs, target, sample.length_mm))
+        out = {"eval_cycle_s": statistics.median(each[len(each) // 2:]), "fd_iteration_sequential_s": walls[-1],
+               "evaluations": float(2 * sample.n_ports + 1), "workers": float(n_workers)}
+        if n_workers > 1:
+            with ProbePool(scn, n_workers, cal, measure.reference_images) as pool:
+                twin.reset()
+                walls, _ = iterations(MeasuredPlant(twin, measure, fs, target, sample.length_mm, probes=pool))
+        out["fd_iteration_s"] = walls[-1]
+    return out
 
 
 def bench_loops(folder: Path, progress: Any) -> list[dict[str, Any]]:
@@ -159,6 +182,9 @@ def main(json_out: bool = False, loops: bool = False, scenarios: str = "scenario
     ev = evaluation_times("4x4")
     figures["eval_cycle_4x4_s"] = ev["eval_cycle_s"]
     figures["fd_iteration_4x4_s"] = ev["fd_iteration_s"]
+    figures["fd_iteration_4x4_sequential_s"] = ev["fd_iteration_sequential_s"]
+    figures["fd_iteration_4x4_speedup"] = ev["fd_iteration_sequential_s"] / ev["fd_iteration_s"]
+    figures["fd_iteration_4x4_workers"] = int(ev["workers"])
     figures["fd_iteration_4x4_evaluations"] = int(ev["evaluations"])
     if loops:
         t0 = time.perf_counter()
