@@ -15,9 +15,9 @@ Register = Callable[[argparse._SubParsersAction], None]
 
 
 def _registrars() -> list[Register]:
-    from metatwin.control.cli import rig, run, twin, vision
+    from metatwin.control.cli import identify, rig, run, sweep, twin, vision
 
-    return [twin.register, vision.register, run.register, rig.register]
+    return [twin.register, vision.register, run.register, rig.register, sweep.register, identify.register]
 
 
 class _Parser(argparse.ArgumentParser):
