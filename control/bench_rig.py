@@ -1,6 +1,7 @@
-"""``metatwin bench rig [--json] [--n N] [--twin-n N] [--sample S]``: the rig link's benchmark
-(:mod:`metatwin.rig.bench`: loopback round trips, the HIL path on a trivial plant) and, with
-``twin_n`` > 0, the HIL path's cost on the twin, the real plant."""
+"""``metatwin bench rig [--json] [--n N] [--twin-n N] [--sample S] [--rig HOST:PORT --rig-key FILE
+[--rig-ca FILE]]``: the rig link's benchmark (:mod:`metatwin.rig.bench`: round trips and the opening
+of a connection on a loopback server, or on the running server ``--rig``; the HIL path on a
+trivial plant) and, with ``twin_n`` > 0, the HIL path's cost on the twin, the real plant."""
 
 from __future__ import annotations
 
@@ -14,9 +15,12 @@ import numpy as np
 
 from metatwin.control.plants import open_twin_for
 from metatwin.control.scenario import build_scenario
+from metatwin.core.errors import ConfigError
 from metatwin.core.samples import get_sample
 from metatwin.rig import bench
+from metatwin.rig.client import link_access
 from metatwin.rig.hil import open_hil
+from metatwin.rig.protocol import parse_host_port
 
 __all__ = ["main", "run", "twin_section"]
 
@@ -48,17 +52,27 @@ def twin_section(sample_name: str, n: int, seed: int) -> dict[str, Any]:
             "note": "two identical twins, the same commands, interleaved; HIL volts are 12-bit quantised"}
 
 
-def run(sample_name: str = "4x4", n: int = 500, twin_n: int = 30, seed: int = 0) -> dict[str, Any]:
-    """The rig bench's result, with the twin section under ``twin`` when ``twin_n`` > 0."""
-    out = bench.run_bench(sample_name, n=n, seed=seed)
+def run(sample_name: str = "4x4", n: int = 500, twin_n: int = 30, seed: int = 0, *, rig: str = "",
+        rig_key: str | None = None, rig_ca: str | None = None) -> dict[str, Any]:
+    """The rig bench's result, with the twin section under ``twin`` when ``twin_n`` > 0; ``rig``:
+    time the link on that running server (``HOST:PORT``, with the key file ``rig_key`` and the
+    TLS certificate ``rig_ca``)."""
+    address, key, tls = None, None, None
+    if rig:
+        address = parse_host_port(rig)
+        key, tls = link_access(rig_key, rig_ca)
+    elif rig_key or rig_ca:
+        raise ConfigError("--rig-key/--rig-ca need --rig HOST:PORT (the loopback server has a key of its own)")
+    out = bench.run_bench(sample_name, n=n, seed=seed, address=address, key=key, tls=tls)
     if twin_n > 0:
         out["twin"] = twin_section(sample_name, twin_n, seed)
     return out
 
 
-def main(json_out: bool = False, *, n: int = 500, twin_n: int = 30, sample_name: str = "4x4") -> int:
+def main(json_out: bool = False, *, n: int = 500, twin_n: int = 30, sample_name: str = "4x4", rig: str = "",
+         rig_key: str | None = None, rig_ca: str | None = None) -> int:
     """Print the report (or the JSON); exit code 0."""
-    result = run(sample_name, n=n, twin_n=twin_n)
+    result = run(sample_name, n=n, twin_n=twin_n, rig=rig, rig_key=rig_key, rig_ca=rig_ca)
     print(json.dumps(result) if json_out else bench.format_report(result))
     sys.stdout.flush()
     return 0

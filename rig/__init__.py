@@ -1,12 +1,13 @@
 """The real rig: PCA9685 PWM chips over I2C (smbus2) on a Raspberry Pi, the inverting amplifier's
-calibration, the Pi's TCP server with its watchdog and safe state, the control computer's client,
-the webcams, and the hardware-in-the-loop path that drives any plant through the rig's own code.
+calibration, the Pi's TCP server with its watchdog, safe state and key (``auth``, ``tls``), the
+control computer's client, the webcams, and the hardware-in-the-loop path that drives any plant
+through the rig's own code.
 
 The rig imports only :mod:`metatwin.core` (never MuJoCo or the twin), so the Pi needs numpy,
 scipy and smbus2 alone. On the Pi::
 
     from metatwin.rig import ServerConfig, serve
-    serve(ServerConfig(bind="0.0.0.0:8765", sample="4x4"))
+    serve(ServerConfig(bind="0.0.0.0:8765", sample="4x4", key_file="/home/pi/rig.key"))
 
 The names below are imported on first use.
 """

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 from metatwin.core.backend import Frame, Limits
 from metatwin.core.errors import ConfigError
 from metatwin.rig.cameras import CameraSpec, StereoSource, open_stereo, parse_sources
-from metatwin.rig.client import ClientOptions, RigClient
+from metatwin.rig.client import ClientOptions, RigClient, link_access
 from metatwin.rig.protocol import parse_host_port
 
 DEFAULT_SETTLE_S = 0.1
@@ -131,6 +131,7 @@ def refuse_unknown(options: dict[str, Any], allowed: tuple[str, ...]) -> None:
 
 CAMERA_KEYS = ("camera_width", "camera_height", "camera_fps", "camera_exposure")
 LINK_KEYS = ("timeout_s", "connect_timeout_s", "retries", "backoff_s", "backoff_max_s")
+ACCESS_KEYS = ("rig_key", "rig_ca")
 
 
 def open_rig(
@@ -142,6 +143,8 @@ def open_rig(
     current_matrix_ma_per_v: NDArray[np.float64] | None = None,
     settle_s: float = DEFAULT_SETTLE_S,
     options: ClientOptions | None = None,
+    rig_key: str | None = None,
+    rig_ca: str | None = None,
     **scenario: Any,
 ) -> RigBackend:
     """Connect to a rig server and return it as a Backend.
@@ -151,7 +154,9 @@ def open_rig(
     ``current_matrix_ma_per_v`` (B, P) is passed, e.g. for a cut beam); ``cameras``: a stereo
     source, a ``(left, right)`` pair of :class:`~metatwin.rig.cameras.CameraSpec`, or text (a replay
     folder, or ``LEFT,RIGHT`` device indices / video files / URLs); ``limits``: default
-    :class:`metatwin.core.backend.Limits` (0-4 V, 27.5 mA); ``settle_s``: pause after each command (s).
+    :class:`metatwin.core.backend.Limits` (0-4 V, 27.5 mA); ``settle_s``: pause after each command (s);
+    ``rig_key``: the rig key file (``metatwin rig keygen``) the server's ``--key`` holds;
+    ``rig_ca``: the certificate (authority) file to check a ``--tls`` server with.
     ``scenario``: the ``[hil]`` keys of a scenario: ``camera_width``/``camera_height`` (px),
     ``camera_fps``, ``camera_exposure`` (driver units), ``timeout_s``, ``connect_timeout_s``,
     ``retries``, ``backoff_s``, ``backoff_max_s`` (the link), and the HIL-only ``watchdog_ms``,
@@ -160,6 +165,7 @@ def open_rig(
     """
     refuse_unknown(scenario, (*CAMERA_KEYS, *LINK_KEYS, "watchdog_ms", "calibration"))
     host, port = parse_host_port(host_port)
+    key, tls = link_access(rig_key, rig_ca)
     if current_matrix_ma_per_v is None:
         from metatwin.core.network import build_network
         from metatwin.core.samples import get_sample
@@ -170,7 +176,8 @@ def open_rig(
     camera = {k[len("camera_"):]: scenario[k] for k in CAMERA_KEYS if k in scenario}
     source = open_cameras(cameras, **camera)
     try:
-        client = RigClient(host, port, current_matrix_ma_per_v, limits or Limits(), options=options)
+        client = RigClient(host, port, current_matrix_ma_per_v, limits or Limits(), options=options, key=key,
+                           tls=tls)
     except Exception:
         source.close()
         raise

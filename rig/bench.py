@@ -2,7 +2,10 @@
 
 - Round trip of a ``set`` command on loopback to a server process with emulated chips (client
   check, framing, server check and quantisation, PCA9685 write + read-back through smbus2 and the
-  register model, acknowledgement), and of a ``ping`` (framing and TCP only): median and p99, ms.
+  register model, acknowledgement), and of a ``ping`` (framing and TCP only): median and p99, ms;
+  or the same against a running server (``address``, with its key and TLS context).
+- The opening of a connection: TCP connect, challenge, hello with its HMAC proof, welcome with
+  the server's proof (and the TLS handshake where the link has TLS), as a monitor.
 - Added cost per evaluation (apply + capture) of the HIL path over calling the same plant
   directly: on a trivial plant (the pure overhead, many samples) and on the twin (the real plant,
   the same command sequence both ways; paired per-command differences). The twin part lives in
@@ -11,6 +14,8 @@
 
 from __future__ import annotations
 
+import ssl
+import subprocess
 import time
 from collections.abc import Callable
 from typing import Any
@@ -60,18 +65,39 @@ def _evaluations(backend: Backend, commands: list[NDArray[np.float64]], warmup: 
     return _time(one, len(commands) - warmup, warmup)
 
 
-def run_bench(sample_name: str = "4x4", n: int = 500, seed: int = 0) -> dict[str, Any]:
-    """Measure the link and the HIL path on a trivial plant; return a JSON-ready dict (times in ms)."""
+def _link(host: str, port: int, key: bytes | None, tls: ssl.SSLContext | None, matrix: NDArray[np.float64],
+          n_ports: int, n: int, warmup: int, rng: np.random.Generator) -> tuple[list[float], ...]:
+    limits = Limits()
+    with RigClient(host, port, matrix, limits, key=key, tls=tls) as client:
+        cmds = iter(drive_commands(n + warmup, n_ports, rng))
+        set_s = _time(lambda: client.set_volts(next(cmds)), n, warmup)
+        ping_s = _time(client.ping, n, warmup)
+        client.safe()
+        n_open = max(10, n // 10)
+        open_s = _time(lambda: RigClient(host, port, matrix, limits, role="monitor", key=key, tls=tls).close(),
+                       n_open, min(5, n_open // 5))
+    return set_s, ping_s, open_s
+
+
+def run_bench(sample_name: str = "4x4", n: int = 500, seed: int = 0, *, address: tuple[str, int] | None = None,
+              key: bytes | None = None, tls: ssl.SSLContext | None = None) -> dict[str, Any]:
+    """Measure the link and the HIL path on a trivial plant; return a JSON-ready dict (times in ms).
+
+    ``address``: time the link on that running server (with ``key`` and ``tls``; it drives random
+    0-0.5 V commands, then the safe state) instead of a loopback server process with a fresh key."""
     sample = get_sample(sample_name)
     matrix = build_network(sample).current_matrix
     rng = np.random.default_rng(seed)
-    limits = Limits()
     warmup = min(50, n // 5)
-    with start_server(sample_name, watchdog_ms=60_000) as server:
-        with RigClient(server.host, server.port, matrix, limits) as client:
-            cmds = iter(drive_commands(n + warmup, sample.n_ports, rng))
-            set_s = _time(lambda: client.set_volts(next(cmds)), n, warmup)
-            ping_s = _time(client.ping, n, warmup)
+    if address is None:
+        # the server logs a line per connection: not on the report
+        with start_server(sample_name, watchdog_ms=60_000, stderr=subprocess.DEVNULL) as server:
+            set_s, ping_s, open_s = _link(server.host, server.port, server.key, None, matrix, sample.n_ports, n,
+                                          warmup, rng)
+        where = "loopback, emulated PCA9685, key"
+    else:
+        set_s, ping_s, open_s = _link(*address, key, tls, matrix, sample.n_ports, n, warmup, rng)
+        where = f"{address[0]}:{address[1]}{', key' if key is not None else ''}{', TLS' if tls is not None else ''}"
     commands = drive_commands(n, sample.n_ports, rng)
     direct = RecordingPlant(sample.n_ports, matrix)
     direct_s = _evaluations(direct, commands, warmup)
@@ -80,8 +106,10 @@ def run_bench(sample_name: str = "4x4", n: int = 500, seed: int = 0) -> dict[str
     d, h = stats_ms(direct_s), stats_ms(hil_s)
     out: dict[str, Any] = {
         "sample": sample_name,
+        "link": where,
         "loopback_set_rtt": stats_ms(set_s),
         "loopback_ping_rtt": stats_ms(ping_s),
+        "connection_open": stats_ms(open_s),
         "direct_evaluation": d,
         "hil_evaluation": h,
         "hil_added_ms_per_evaluation": h["median_ms"] - d["median_ms"],
@@ -92,12 +120,13 @@ def run_bench(sample_name: str = "4x4", n: int = 500, seed: int = 0) -> dict[str
 
 def format_report(result: dict[str, Any]) -> str:
     """Human-readable lines of a :func:`run_bench` result."""
-    s, p = result["loopback_set_rtt"], result["loopback_ping_rtt"]
+    s, p, o = result["loopback_set_rtt"], result["loopback_ping_rtt"], result["connection_open"]
     d, h = result["direct_evaluation"], result["hil_evaluation"]
     lines = [
-        f"rig bench ({result['sample']}, loopback, emulated PCA9685)",
+        f"rig bench ({result['sample']}, {result['link']})",
         f"  set-voltages round trip: median {s['median_ms']:.3f} ms, p99 {s['p99_ms']:.3f} ms (n={s['n']})",
         f"  ping round trip:         median {p['median_ms']:.3f} ms, p99 {p['p99_ms']:.3f} ms",
+        f"  connection open (connect, challenge, hello, welcome): median {o['median_ms']:.3f} ms (n={o['n']})",
         f"  trivial plant, direct:   median {d['median_ms']:.4f} ms per evaluation",
         f"  trivial plant, HIL:      median {h['median_ms']:.3f} ms, p99 {h['p99_ms']:.3f} ms",
         f"  HIL added per evaluation (trivial plant): {result['hil_added_ms_per_evaluation']:.3f} ms",

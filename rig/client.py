@@ -1,6 +1,8 @@
 """The control computer's side of the rig link (blocking sockets, one request at a time).
 
-:class:`RigClient` connects, says hello, and sends commands with increasing sequence numbers.
+:class:`RigClient` connects (in TLS when given a context), answers the server's challenge with
+its hello (with the rig key: a proof that it holds the key, and it checks the server's proof in
+the welcome; :mod:`metatwin.rig.auth`), and sends commands with increasing sequence numbers.
 Every request has a timeout; a broken or silent link is closed and reopened with exponential
 backoff, and the same request (same ``seq``) is sent again: the server acknowledges a repeated
 ``seq`` without applying anything twice. Before sending, a voltage command is checked again here:
@@ -13,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import itertools
 import socket
+import ssl
 import time
 import uuid
 from collections.abc import Callable
@@ -24,8 +27,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from metatwin.core.backend import Limits, check_limits
-from metatwin.core.errors import DeviceError, LimitError
-from metatwin.rig import protocol
+from metatwin.core.errors import ConfigError, DeviceError, LimitError
+from metatwin.rig import auth, protocol
 
 Connect = Callable[[tuple[str, int], float], socket.socket]
 
@@ -54,19 +57,33 @@ class Ack:
     repeat: bool
 
 
+def link_access(rig_key: str | None, rig_ca: str | None) -> tuple[bytes | None, ssl.SSLContext | None]:
+    """The rig key in file ``rig_key`` and a TLS context trusting ``rig_ca`` (each None when not given)."""
+    for name, value in (("rig_key", rig_key), ("rig_ca", rig_ca)):
+        if value is not None and (not isinstance(value, str) or not value):
+            raise ConfigError(f"hil.{name} = {value!r}; expected the path of a file")
+    from metatwin.rig.tls import client_context
+
+    key = auth.load_key(rig_key) if rig_key else None
+    tls = client_context(rig_ca) if rig_ca else None
+    return key, tls
+
+
 def _connect(address: tuple[str, int], timeout_s: float) -> socket.socket:
     return socket.create_connection(address, timeout=timeout_s)
 
 
 class _Incompatible(DeviceError):
-    """The server answered but cannot serve this controller (version, port count): not retried."""
+    """The server answered but cannot serve this controller (version, port count, key, TLS): not retried."""
 
 
 class RigClient:
     """A controller (or ``role="monitor"``) connection to a rig server at ``host:port``.
 
     ``current_matrix_ma_per_v`` (B, P) and ``limits`` are the control side's own copy of the
-    limits; ``connect`` and ``sleep`` are passed in for tests. Connects on construction."""
+    limits; ``key``: the rig key (None: only a server without a key is accepted); ``tls``: a
+    client TLS context (:func:`metatwin.rig.tls.client_context`; None: plain TCP); ``connect``
+    and ``sleep`` are passed in for tests. Connects on construction."""
 
     def __init__(
         self,
@@ -80,8 +97,12 @@ class RigClient:
         connect: Connect = _connect,
         sleep: Callable[[float], None] = time.sleep,
         session: str | None = None,
+        key: bytes | None = None,
+        tls: ssl.SSLContext | None = None,
     ) -> None:
         self.address = (host, port)
+        self._key = key
+        self._tls = tls
         self.current_matrix = np.asarray(current_matrix_ma_per_v, dtype=float)
         self.n_ports = int(self.current_matrix.shape[1])
         self.limits = limits
@@ -100,27 +121,31 @@ class RigClient:
         self._request(None)  # connect (with the same retries and backoff as every request)
 
     # ----- connection -----------------------------------------------------------------------
+    def _where(self) -> str:
+        return f"{self.address[0]}:{self.address[1]}"
+
     def _open(self) -> None:
         try:
             sock = self._connect(self.address, self.options.connect_timeout_s)
         except OSError as exc:
-            raise DeviceError(f"rig link: cannot connect to {self.address[0]}:{self.address[1]} "
-                              f"({exc})") from None
+            raise DeviceError(f"rig link: cannot connect to {self._where()} ({exc})") from None
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self._tls is not None:
+                sock.settimeout(self.options.connect_timeout_s)
+                try:
+                    sock = self._tls.wrap_socket(sock, server_hostname=self.address[0])
+                except ssl.SSLCertVerificationError as exc:  # retrying cannot help
+                    raise _Incompatible(f"rig link: TLS with {self._where()}: the server's certificate does not "
+                                        f"check against --rig-ca ({exc.verify_message})") from None
+                except ssl.SSLError as exc:
+                    raise _Incompatible(f"rig link: TLS with {self._where()} failed ({exc.reason or exc}; "
+                                        "is the server started with --tls?)") from None
             sock.settimeout(self.options.timeout_s)
-            protocol.send_message(sock, {"type": "hello", "version": protocol.VERSION,
-                                         "role": self.role, "session": self.session})
-            reply = protocol.recv_message(sock)
+            reply = self._hello(sock)
         except (OSError, DeviceError):
             sock.close()
             raise
-        if reply.get("type") != "welcome":
-            sock.close()
-            reason = str(reply.get("reason", reply))[:200]
-            if reply.get("code") == "protocol":  # version or hello format: retrying cannot help
-                raise _Incompatible(f"rig link: server refused hello: {reason}")
-            raise DeviceError(f"rig link: server refused hello: {reason}")
         if reply.get("n_ports") != self.n_ports:
             sock.close()
             raise _Incompatible(
@@ -129,6 +154,53 @@ class RigClient:
             )
         self._sock = sock
         self.welcome = reply
+
+    def _hello(self, sock: socket.socket) -> dict[str, Any]:
+        """Answer the server's challenge; return its welcome once the server has proven the key."""
+        where = self._where()
+        try:
+            challenge = protocol.recv_message(sock)
+        except TimeoutError:
+            hint = "" if self._tls is not None else "; a server started with --tls needs --rig-ca FILE"
+            raise TimeoutError(f"no challenge within {self.options.timeout_s:g} s{hint}") from None
+        if challenge.get("type") == "refused":
+            raise DeviceError(f"rig link: server refused the connection: {str(challenge.get('reason'))[:200]}")
+        if challenge.get("type") != "challenge" or challenge.get("version") != protocol.VERSION:
+            raise _Incompatible(f"rig link: {where} did not open with a protocol-{protocol.VERSION} challenge "
+                                f"(got {str(challenge)[:80]}); is it a metatwin rig server of this version?")
+        server_nonce = auth.from_hex(challenge.get("nonce"), auth.NONCE_BYTES)
+        method = challenge.get("auth")
+        if server_nonce is None or method not in ("none", "hmac-sha256"):
+            raise _Incompatible(f"rig link: {where} sent a malformed challenge ({str(challenge)[:80]})")
+        hello: dict[str, Any] = {"type": "hello", "version": protocol.VERSION, "role": self.role,
+                                 "session": self.session}
+        client_nonce = auth.new_nonce()
+        if method == "hmac-sha256":
+            if self._key is None:
+                raise _Incompatible(f"rig link: {where} requires the rig key: pass --rig-key FILE (or hil.rig_key)")
+            hello["nonce"] = client_nonce.hex()
+            hello["proof"] = auth.proof(self._key, "client", protocol.VERSION, server_nonce, client_nonce,
+                                        self.role, self.session)
+        elif self._key is not None:
+            raise _Incompatible(f"rig link: {where} has no key (started without --key), so it cannot prove "
+                                "it is the rig; connect without --rig-key to accept that")
+        protocol.send_message(sock, hello)
+        reply = protocol.recv_message(sock)
+        if reply.get("type") != "welcome":
+            reason = str(reply.get("reason", reply))[:200]
+            if reply.get("code") == "auth":
+                raise _Incompatible(f"rig link: {where} refused the connection: {reason} (--rig-key must be "
+                                    "the server's --key file)")
+            if reply.get("code") == "protocol":  # version or hello format: retrying cannot help
+                raise _Incompatible(f"rig link: server refused hello: {reason}")
+            raise DeviceError(f"rig link: server refused hello: {reason}")
+        if self._key is not None:
+            expected = auth.proof(self._key, "server", protocol.VERSION, server_nonce, client_nonce,
+                                  self.role, self.session)
+            if not auth.proofs_match(expected, reply.get("proof")):
+                raise _Incompatible(f"rig link: {where} did not prove it holds the rig key (another key, or "
+                                    "not this rig's server); nothing was sent")
+        return reply
 
     def _drop(self) -> None:
         if self._sock is not None:

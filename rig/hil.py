@@ -1,7 +1,9 @@
 """Hardware-in-the-loop: the rig's own code path drives a simulated plant (the twin).
 
 ``control`` -> :class:`HilBackend.apply` -> :class:`~metatwin.rig.client.RigClient` -> TCP on loopback ->
-``python -m metatwin.rig.server --emulate`` (a separate process) -> :class:`~metatwin.rig.actuator.Actuator` ->
+``python -m metatwin.rig.server --emulate --key -`` (a separate process with a fresh random key: the
+client proves it in its hello and checks the server's proof, as on the bench) ->
+:class:`~metatwin.rig.actuator.Actuator` ->
 :class:`~metatwin.rig.pca9685.PCA9685` driver -> smbus2 -> emulated PCA9685 registers. The server's
 acknowledgement carries the emulated chips' output-pin duties; through the amplifier calibration
 (the same file the server uses) they become the port voltages applied to the plant, and the
@@ -20,7 +22,7 @@ from numpy.typing import NDArray
 from metatwin.core.backend import Backend, Clocked, Frame, Limits
 from metatwin.core.errors import ConfigError, DeviceError
 from metatwin.rig.amplifier import Amplifier, load_config
-from metatwin.rig.backend import CAMERA_KEYS, LINK_KEYS, client_options, refuse_unknown
+from metatwin.rig.backend import ACCESS_KEYS, CAMERA_KEYS, LINK_KEYS, client_options, refuse_unknown
 from metatwin.rig.client import Ack, ClientOptions, RigClient
 from metatwin.rig.spawn import ServerProcess, start_server
 
@@ -160,13 +162,14 @@ def open_hil(
     10 s: the twin is slow); ``close_plant``: :meth:`HilBackend.close` also closes ``plant``;
     ``scenario``: the other ``[hil]`` keys of a scenario: the link's ``timeout_s``,
     ``connect_timeout_s``, ``retries``, ``backoff_s``, ``backoff_max_s``, and the rig-only
-    ``cameras``, ``settle_s`` and ``camera_*`` keys (ignored: in HIL the twin renders the frames
-    and settles itself), so that one scenario file serves ``--backend hil`` and ``--backend rig``.
+    ``cameras``, ``settle_s``, ``camera_*``, ``rig_key`` and ``rig_ca`` keys (ignored: in HIL the
+    twin renders the frames and settles itself, and the server gets a fresh key of its own), so
+    that one scenario file serves ``--backend hil`` and ``--backend rig``.
     """
     from metatwin.core.network import build_network
     from metatwin.core.samples import get_sample
 
-    refuse_unknown(scenario, (*LINK_KEYS, *CAMERA_KEYS, "cameras", "settle_s"))
+    refuse_unknown(scenario, (*LINK_KEYS, *CAMERA_KEYS, *ACCESS_KEYS, "cameras", "settle_s"))
     if not (isinstance(watchdog_ms, int | float) and not isinstance(watchdog_ms, bool) and watchdog_ms > 0):
         raise ConfigError(f"hil.watchdog_ms = {watchdog_ms!r}; expected a positive number of ms")
     if options is None:
@@ -183,7 +186,7 @@ def open_hil(
     server = start_server(sample_name, watchdog_ms=watchdog_ms, calibration=calibration, limits=lim,
                           ready_timeout_s=ready_timeout_s)
     try:
-        client = RigClient(server.host, server.port, matrix, lim, options=options)
+        client = RigClient(server.host, server.port, matrix, lim, options=options, key=server.key)
     except Exception:
         server.stop()
         raise

@@ -2,15 +2,25 @@
 
 A frame is a 4-byte big-endian body length followed by a UTF-8 JSON object (``allow_nan`` off),
 sent in one write. Bodies longer than :data:`MAX_FRAME_BYTES` (or empty) are a protocol error:
-the server answers with a refusal and closes, since it cannot resynchronise.
+the server answers with a refusal and closes, since it cannot resynchronise. With TLS
+(:mod:`metatwin.rig.tls`) the same frames travel inside the TLS stream.
 
-Messages (``type`` field), client -> server:
+The opening (:mod:`metatwin.rig.auth` has the proofs):
 
-- ``hello`` ``{version, role: "controller"|"monitor", session: str}``; the server answers
-  ``welcome`` ``{version, role, sample, n_ports, port_names, volts_min, volts_max, limits,
-  watchdog_ms, emulated, last_seq}``. One controller at a time (a hello with the current
-  controller's own non-empty session takes the slot over: the same client after a half-open
-  link); monitors may only read.
+- server -> client, at once: ``challenge`` ``{version, auth: "hmac-sha256"|"none", nonce}`` (the
+  server nonce, 64 hex digits).
+- client -> server: ``hello`` ``{version, role: "controller"|"monitor", session: str, nonce,
+  proof}`` (the client nonce and the client's proof; both left out where ``auth`` is ``"none"``).
+- server -> client: ``welcome`` ``{version, role, sample, n_ports, port_names, volts_min,
+  volts_max, limits, watchdog_ms, emulated, last_seq, proof}`` (the server's proof, ``null``
+  without a key), or a refusal and the end of the connection. A hello that does not
+  authenticate (wrong key, no proof, a replay, anything malformed) always gets the same
+  :data:`AUTH_REFUSAL`. One controller at a time (a hello with the current controller's own
+  non-empty session takes the slot over: the same client after a half-open link); monitors may
+  only read.
+
+Then, client -> server:
+
 - ``set`` ``{seq: int >= 0, volts: [P numbers]}`` -> ``ack`` ``{seq, volts, counts, outputs,
   repeat}``: the quantised volts and the channel counts written (and, with an emulated chip, the
   output-pin duties). A repeated ``seq`` with the same command is acknowledged again (and
@@ -20,7 +30,7 @@ Messages (``type`` field), client -> server:
   ``counts`` are read back from the chips' registers.
 
 Anything malformed or out of range gets ``refused`` ``{seq, code, reason}`` with ``code`` one of
-``protocol``, ``limit``, ``state``, ``device``, and actuates nothing.
+``protocol``, ``limit``, ``state``, ``device``, ``auth``, and actuates nothing.
 """
 
 from __future__ import annotations
@@ -34,10 +44,11 @@ from typing import Any
 
 from metatwin.core.errors import DeviceError
 
-VERSION = 1
+VERSION = 2
 MAX_FRAME_BYTES = 64 * 1024
 HEADER = struct.Struct(">I")
 ROLES = ("controller", "monitor")
+AUTH_REFUSAL = {"type": "refused", "seq": None, "code": "auth", "reason": "authentication failed"}
 
 
 class ProtocolError(Exception):

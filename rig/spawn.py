@@ -2,7 +2,9 @@
 
 :func:`start_server` runs ``python -m metatwin.rig.server --bind HOST:0 ...``, waits for its ``listening on``
 line to learn the port, and returns a :class:`ServerProcess` context manager that stops it with
-SIGTERM (the server then writes the safe state) and kills it if it does not exit in time.
+SIGTERM (the server then writes the safe state) and kills it if it does not exit in time. By
+default the server gets a fresh random key through its stdin (``--key -``: the key is never
+written to a file), which :attr:`ServerProcess.key` holds for the clients.
 """
 
 from __future__ import annotations
@@ -23,18 +25,21 @@ from typing import IO, Any
 
 from metatwin.core.backend import Limits
 from metatwin.core.errors import DeviceError
+from metatwin.rig import auth
 
 _LISTENING = re.compile(r"listening on (\S+):(\d+)")
 
 
 @dataclass
 class ServerProcess:
-    """A running server: ``host``/``port`` it listens on and its :class:`subprocess.Popen`."""
+    """A running server: ``host``/``port`` it listens on, its :class:`subprocess.Popen`, and
+    ``key``, the rig key its clients must prove (None: a server without a key)."""
 
     proc: subprocess.Popen[str]
     host: str
     port: int
     state_file: Path | None = None
+    key: bytes | None = None
 
     def state(self) -> dict[str, Any]:
         """The emulated chips' state as the server last wrote it (see :func:`metatwin.rig.server.emulator_state`)."""
@@ -86,13 +91,20 @@ def server_command(
     calibration: str | None = None,
     limits: Limits = Limits(),  # noqa: B008 (frozen dataclass)
     python: str = sys.executable,
+    key_from_stdin: bool = False,
+    tls: tuple[str, str] | None = None,
 ) -> list[str]:
-    """The argv of a server process."""
+    """The argv of a server process (``key_from_stdin``: ``--key -``; ``tls``: certificate and
+    private key files for ``--tls``)."""
     cmd = [python, "-m", "metatwin.rig.server", "--bind", f"{host}:{port}", "--sample", sample_name,
            "--watchdog-ms", repr(float(watchdog_ms)), "--min-volts", repr(limits.min_volts),
            "--max-volts", repr(limits.max_volts), "--max-current-ma", repr(limits.max_current_ma)]
     if emulate:
         cmd.append("--emulate")
+    if key_from_stdin:
+        cmd += ["--key", "-"]
+    if tls is not None:
+        cmd += ["--tls", str(tls[0]), str(tls[1])]
     if calibration is not None:
         cmd += ["--calibration", str(calibration)]
     return cmd
@@ -110,18 +122,36 @@ def start_server(
     ready_timeout_s: float = 30.0,
     state_file: str | Path | None = None,
     extra_args: Sequence[str] = (),
+    key: bytes | None = None,
+    authenticate: bool = True,
+    tls: tuple[str, str] | None = None,
 ) -> ServerProcess:
     """Start a server on ``host`` (an ephemeral port) and wait until it listens.
 
     ``state_file``: with ``emulate``, the server rewrites this JSON file after every I2C write
-    (read it with :meth:`ServerProcess.state`); ``stderr``: where the server's log lines go."""
+    (read it with :meth:`ServerProcess.state`); ``stderr``: where the server's log lines go;
+    ``key``: the rig key (default: a fresh random one), handed over on the server's stdin;
+    ``authenticate=False``: no key at all (the server then listens on loopback only); ``tls``:
+    (certificate, private key) PEM files."""
+    if authenticate and key is None:
+        key = auth.new_key()
+    if not authenticate:
+        key = None
     cmd = server_command(sample_name, host=host, watchdog_ms=watchdog_ms, emulate=emulate,
-                         calibration=calibration, limits=limits) + list(extra_args)
+                         calibration=calibration, limits=limits, key_from_stdin=key is not None,
+                         tls=tls) + list(extra_args)
     if state_file is not None:
         cmd += ["--state-file", str(state_file)]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE if key is not None else subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=stderr, text=True, env=env)
     assert proc.stdout is not None
+    if proc.stdin is not None:
+        try:
+            proc.stdin.write((key.hex() if key is not None else "") + "\n")
+            proc.stdin.close()
+        except BrokenPipeError:  # the server exited at once: reported below with its exit code
+            pass
     deadline = time.monotonic() + ready_timeout_s
     line = ""
     with selectors.DefaultSelector() as sel:
@@ -135,7 +165,7 @@ def start_server(
             m = _LISTENING.search(line)
             if m:
                 return ServerProcess(proc, m.group(1), int(m.group(2)),
-                                     None if state_file is None else Path(state_file))
+                                     None if state_file is None else Path(state_file), key)
     code = proc.poll()
     if code is None:
         proc.kill()

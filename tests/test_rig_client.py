@@ -14,22 +14,28 @@ from metatwin.core.backend import Limits
 from metatwin.core.errors import DeviceError, LimitError
 from metatwin.core.network import build_network
 from metatwin.core.samples import get_sample
-from metatwin.rig import protocol
+from metatwin.rig import auth, protocol
 from metatwin.rig.client import ClientOptions, RigClient
 from metatwin.rig.spawn import start_server
 
 MATRIX = build_network(get_sample("4x4")).current_matrix
-WELCOME = {"type": "welcome", "version": 1, "role": "controller", "sample": "4x4", "n_ports": 16,
+WELCOME = {"type": "welcome", "version": protocol.VERSION, "role": "controller", "sample": "4x4", "n_ports": 16,
            "port_names": [], "volts_min": [0.0] * 16, "volts_max": [6.0] * 16, "limits": {},
            "watchdog_ms": 1000, "emulated": True, "last_seq": None}
 
 
+def challenge(auth_name: str = "none") -> dict:
+    return {"type": "challenge", "version": protocol.VERSION, "auth": auth_name, "nonce": "ab" * 32}
+
+
 class FakeServer:
-    """A scripted server in a thread: ``script(connection_index, message)`` returns the reply, or
+    """A scripted server in a thread: it opens each connection with ``opening`` (a keyless
+    challenge by default), then ``script(connection_index, message)`` returns the reply, or
     ``None`` to stay silent. Records every message per connection."""
 
-    def __init__(self, script) -> None:
+    def __init__(self, script, opening: dict | None = None) -> None:
         self.script = script
+        self.opening = opening or challenge()
         self.listener = socket.create_server(("127.0.0.1", 0))
         self.port = self.listener.getsockname()[1]
         self.received: list[list[dict]] = []
@@ -54,6 +60,7 @@ class FakeServer:
         conn.settimeout(5.0)
         with conn:
             try:
+                protocol.send_message(conn, self.opening)
                 while True:
                     msg = protocol.recv_message(conn)
                     self.received[index].append(msg)
@@ -218,7 +225,7 @@ def test_reconnect_and_resend_against_the_server(tmp_path):
         proxy = CuttingProxy((srv.host, srv.port))
         sleeps = Sleeps()
         try:
-            ctl = RigClient("127.0.0.1", proxy.port, MATRIX, Limits(), sleep=sleeps,
+            ctl = RigClient("127.0.0.1", proxy.port, MATRIX, Limits(), sleep=sleeps, key=srv.key,
                             options=ClientOptions(timeout_s=2.0, backoff_s=0.05))
             first = ctl.set_volts(np.full(16, 0.4))
             proxy.cut_next_reply = True
@@ -231,3 +238,38 @@ def test_reconnect_and_resend_against_the_server(tmp_path):
             ctl.close()
         finally:
             proxy.close()
+
+
+# ----- the client checks the server too -----------------------------------------------------------
+KEY = bytes(range(32))
+
+
+def test_a_server_that_cannot_prove_the_key_is_refused_and_not_retried():
+    # a server that asks for a proof but answers with a welcome whose own proof is wrong (a fake
+    # rig that accepts anything): the client sends nothing after the hello
+    fake = FakeServer(lambda i, m: {**WELCOME, "proof": "00" * 32} if m["type"] == "hello" else None,
+                      opening=challenge("hmac-sha256"))
+    try:
+        with pytest.raises(DeviceError, match=r"did not prove it holds the rig key .* nothing was sent"):
+            RigClient("127.0.0.1", fake.port, MATRIX, Limits(), key=KEY, options=ClientOptions(timeout_s=0.5))
+        assert [[m["type"] for m in conv] for conv in fake.received] == [["hello"]]
+        hello = fake.received[0][0]
+        assert hello["proof"] == auth.proof(KEY, "client", protocol.VERSION, bytes.fromhex("ab" * 32),
+                                            bytes.fromhex(hello["nonce"]), "controller", hello["session"])
+        # a server without a key cannot prove anything either: a client holding a key refuses it
+        fake.opening = challenge("none")
+        with pytest.raises(DeviceError, match=r"has no key \(started without --key\)"):
+            RigClient("127.0.0.1", fake.port, MATRIX, Limits(), key=KEY, options=ClientOptions(timeout_s=0.5))
+        assert len(fake.received) == 2 and fake.received[1] == []  # no hello was sent
+    finally:
+        fake.close()
+
+
+def test_a_client_without_the_key_stops_at_the_challenge():
+    fake = FakeServer(lambda i, m: WELCOME, opening=challenge("hmac-sha256"))
+    try:
+        with pytest.raises(DeviceError, match=r"requires the rig key: pass --rig-key FILE"):
+            make_client(fake.port, Sleeps())
+        assert fake.received == [[]]
+    finally:
+        fake.close()

@@ -23,6 +23,7 @@ from metatwin.core.backend import Limits
 from metatwin.core.errors import DeviceError
 from metatwin.core.network import build_network
 from metatwin.core.samples import get_sample
+from metatwin.rig.auth import load_key, new_key, write_key
 from metatwin.rig.client import ClientOptions, RigClient
 from metatwin.rig.hil import open_hil
 from metatwin.rig.plants import RecordingPlant
@@ -115,8 +116,9 @@ def test_a_scenario_runs_against_an_emulated_rig_server(direct, tmp_path):
     seen: list[list[int]] = []
     stop = threading.Event()
     log = tmp_path / "server.log"
+    key_file = write_key(tmp_path / "rig.key", new_key())
     with log.open("w") as err, start_server("4x4", watchdog_ms=5000, state_file=tmp_path / "state.json",
-                                            stderr=err) as srv:
+                                            stderr=err, key=load_key(key_file)) as srv:
         def watch() -> None:
             while not stop.is_set():
                 out = srv.state()["outputs"]
@@ -127,7 +129,7 @@ def test_a_scenario_runs_against_an_emulated_rig_server(direct, tmp_path):
         watcher = threading.Thread(target=watch, daemon=True)
         watcher.start()
         try:
-            res = metatwin("run", str(SCENARIO), "--backend", "rig", "--rig", srv.address,
+            res = metatwin("run", str(SCENARIO), "--backend", "rig", "--rig", srv.address, "--rig-key", str(key_file),
                            *sets(f"model.file={direct['model']}", 'controllers=["model"]',
                                  "measurement.source=vision", "model.source=vision",
                                  f"measurement.calibration={direct['calibration']}", f"hil.cameras={direct['replay']}"),
@@ -137,7 +139,7 @@ def test_a_scenario_runs_against_an_emulated_rig_server(direct, tmp_path):
             watcher.join(2)
         assert res.returncode == 0, res.stderr[-2000:]
         summary = json.loads(res.stdout)
-        with RigClient(srv.host, srv.port, MATRIX, Limits(), role="monitor") as mon:
+        with RigClient(srv.host, srv.port, MATRIX, Limits(), role="monitor", key=srv.key) as mon:
             status = mon.status()
         final = srv.state()["outputs"]
     row = rows(summary)["model"]
@@ -170,8 +172,15 @@ def test_hil_backend_routes_commands_through_the_emulated_chip_and_resends_after
         assert hil.resends == 1 and np.allclose(frame.volts, applied)
         assert len(plant.history) == 3 and np.all(plant.history[-1] == applied)
         with pytest.raises(DeviceError, match="only the controller"):  # a monitor cannot take over
-            RigClient(hil.server.host, hil.server.port, MATRIX, Limits(), role="monitor")._request(
+            RigClient(hil.server.host, hil.server.port, MATRIX, Limits(), role="monitor", key=hil.server.key)._request(
                 {"type": "set", "seq": 100, "volts": [0.0] * 16})
+        # the HIL server has a fresh key of its own: without it, nothing gets in
+        assert hil.server.key is not None and len(hil.server.key) == 32 and hil.client.welcome["proof"]
+        before = len(plant.history)
+        for key, msg in ((None, "requires the rig key"), (bytes(32), "authentication failed")):
+            with pytest.raises(DeviceError, match=msg):
+                RigClient(hil.server.host, hil.server.port, MATRIX, Limits(), role="monitor", key=key)
+        assert len(plant.history) == before  # the refused connections reached nothing
         server = hil.server
     assert plant.closed and not server.alive() and server.proc.returncode == 0
     assert np.all(plant.history[-1] == 0.0)
@@ -180,9 +189,11 @@ def test_hil_backend_routes_commands_through_the_emulated_chip_and_resends_after
 def test_rig_backend_resends_after_a_watchdog_trip(direct, tmp_path):
     from metatwin.rig.backend import open_rig
 
-    with start_server("4x4", watchdog_ms=200, state_file=tmp_path / "s.json", stderr=subprocess.DEVNULL) as srv:
+    key_file = write_key(tmp_path / "rig.key", new_key())
+    with start_server("4x4", watchdog_ms=200, state_file=tmp_path / "s.json", stderr=subprocess.DEVNULL,
+                      key=load_key(key_file)) as srv:
         rig = open_rig(srv.address, "4x4", str(direct["replay"]), settle_s=0.0,
-                       options=ClientOptions(timeout_s=2.0))
+                       options=ClientOptions(timeout_s=2.0), rig_key=str(key_file))
         with rig:
             applied = rig.apply(np.full(16, 0.7))
             time.sleep(0.35)

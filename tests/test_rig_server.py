@@ -23,8 +23,8 @@ from metatwin.core.backend import Limits
 from metatwin.core.errors import DeviceError, LimitError
 from metatwin.core.network import build_network
 from metatwin.core.samples import get_sample
+from metatwin.rig import auth, protocol
 from metatwin.rig import pca9685 as reg
-from metatwin.rig import protocol
 from metatwin.rig.client import ClientOptions, RigClient
 from metatwin.rig.spawn import start_server
 
@@ -35,7 +35,7 @@ FAST = ClientOptions(connect_timeout_s=1.0, timeout_s=1.0, retries=0)
 
 
 def client(srv, role: str = "controller", options: ClientOptions = FAST, **kw) -> RigClient:
-    return RigClient(srv.host, srv.port, MATRIX, Limits(), role=role, options=options, **kw)
+    return RigClient(srv.host, srv.port, MATRIX, Limits(), role=role, options=options, key=srv.key, **kw)
 
 
 def wait_for(predicate, timeout_s: float, poll_s: float = 0.002) -> float:
@@ -129,15 +129,19 @@ def test_killing_the_client_drives_the_safe_state_at_once(tmp_path):
         from metatwin.core.network import build_network
         from metatwin.core.samples import get_sample
         m = build_network(get_sample("4x4")).current_matrix
-        c = RigClient("127.0.0.1", int(sys.argv[1]), m, Limits())
+        c = RigClient("127.0.0.1", int(sys.argv[1]), m, Limits(), key=bytes.fromhex(sys.stdin.readline()))
         c.set_volts(np.full(16, 1.2))
         print("applied", flush=True)
         time.sleep(60)
     """)
     with start_server("4x4", watchdog_ms=20_000, state_file=tmp_path / "s.json",
                       stderr=subprocess.DEVNULL) as srv:
-        proc = subprocess.Popen([sys.executable, "-c", script, str(srv.port)], stdout=subprocess.PIPE, text=True)
+        proc = subprocess.Popen([sys.executable, "-c", script, str(srv.port)], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
         try:
+            assert proc.stdin is not None
+            proc.stdin.write(srv.key.hex() + "\n")
+            proc.stdin.close()
             assert proc.stdout is not None and proc.stdout.readline().strip() == "applied"
             assert srv.state()["outputs"] != SAFE
             os.kill(proc.pid, signal.SIGKILL)
@@ -228,8 +232,15 @@ def test_client_side_limits_stop_a_command_before_it_is_sent(srv):
 
 # ----- malformed frames: refusals or a closed connection, never actuation, never a crash --------
 def raw_controller(srv, session: str) -> socket.socket:
+    """A controller connection opened by hand: the challenge, a hello with its proof, the welcome."""
     sock = socket.create_connection((srv.host, srv.port), timeout=2.0)
-    protocol.send_message(sock, {"type": "hello", "version": 1, "role": "controller", "session": session})
+    challenge = protocol.recv_message(sock)
+    assert challenge["type"] == "challenge" and challenge["auth"] == "hmac-sha256"
+    nonce = auth.new_nonce()
+    proof = auth.proof(srv.key, "client", protocol.VERSION, bytes.fromhex(challenge["nonce"]), nonce,
+                       "controller", session)
+    protocol.send_message(sock, {"type": "hello", "version": protocol.VERSION, "role": "controller",
+                                 "session": session, "nonce": nonce.hex(), "proof": proof})
     assert protocol.recv_message(sock)["type"] == "welcome"
     return sock
 
@@ -417,12 +428,13 @@ def test_random_bytes_never_actuate_or_crash(fuzz_srv, junk):
 
 
 # ----- exceptions inside the server: the safe state, and the server keeps serving ------------------
-HELLO = {"type": "hello", "version": 1, "role": "controller", "session": "x"}
+HELLO = {"type": "hello", "version": protocol.VERSION, "role": "controller", "session": "x"}
 
 
 def in_process(emu, act, log, *conversations):
-    """Run an in-process RigServer on loopback; each conversation is a list of messages sent on its
-    own connection (one reply read after each); returns the replies and the outputs after each."""
+    """Run an in-process RigServer (no key) on loopback; each conversation is a list of messages sent
+    on its own connection after the server's challenge (one reply read after each); returns the
+    replies and the outputs after each."""
     import asyncio
 
     from metatwin.rig.server import RigServer
@@ -432,6 +444,8 @@ def in_process(emu, act, log, *conversations):
 
     async def talk(port: int, messages: list[dict]) -> list[dict]:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        challenge = protocol.decode(await protocol.read_frame(reader))
+        assert challenge["type"] == "challenge" and challenge["auth"] == "none"
         out = []
         for m in messages:
             writer.write(protocol.encode(m))

@@ -24,6 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--backend", default="twin", choices=("twin", "hil", "rig"),
                      help="what to drive (default: twin)")
     run.add_argument("--rig", default="", metavar="HOST:PORT", help="rig server address (--backend rig)")
+    run.add_argument("--rig-key", default=None, metavar="FILE",
+                     help="rig key file, the server's --key (--backend rig; same as --set hil.rig_key=FILE)")
+    run.add_argument("--rig-ca", default=None, metavar="FILE",
+                     help="TLS: the rig server's certificate (--backend rig; same as --set hil.rig_ca=FILE)")
     run.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/<scenario>-<time>)")
     run.add_argument("--json", action="store_true", help="print the JSON summary instead of the table")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -51,6 +55,10 @@ def register(sub: argparse._SubParsersAction) -> None:
             p.add_argument("--twin-n", type=int, default=30, metavar="N",
                            help="twin evaluations each way for the HIL-over-twin cost (0: skip; default 30)")
             p.add_argument("--sample", default="4x4", help="sample preset (default 4x4)")
+            p.add_argument("--rig", default="", metavar="HOST:PORT",
+                           help="time the link on this running server instead of a loopback one")
+            p.add_argument("--rig-key", default=None, metavar="FILE", help="with --rig: the rig key file")
+            p.add_argument("--rig-ca", default=None, metavar="FILE", help="with --rig: TLS, the server's certificate")
         p.set_defaults(func=_bench)
 
 
@@ -62,7 +70,11 @@ def _run(args: argparse.Namespace) -> int:
     from metatwin.control.scenario import load_scenario
     from metatwin.core.overrides import parse_assignments
 
-    scn = load_scenario(args.scenario, parse_assignments(args.set))
+    sets = parse_assignments(args.set)
+    for key, value in (("hil.rig_key", args.rig_key), ("hil.rig_ca", args.rig_ca)):
+        if value is not None:
+            sets[key] = json.dumps(value)  # a TOML string, whatever the path looks like
+    scn = load_scenario(args.scenario, sets)
     out = run_scenario(scn, backend=args.backend, rig_address=args.rig,
                        out_dir=Path(args.out) if args.out else None,
                        progress=None if args.quiet else sys.stderr, pause=ask_operator,
@@ -120,7 +132,8 @@ def _bench(args: argparse.Namespace) -> int:
             raise ConfigError(f"--n must be at least 20, got {args.n}")
         if args.twin_n < 0:
             raise ConfigError(f"--twin-n must be >= 0, got {args.twin_n}")
-        return int(module.main(args.json, n=args.n, twin_n=args.twin_n, sample_name=args.sample))
+        return int(module.main(args.json, n=args.n, twin_n=args.twin_n, sample_name=args.sample, rig=args.rig,
+                               rig_key=args.rig_key, rig_ca=args.rig_ca))
     if not hasattr(module, "main"):
         raise ConfigError(f"bench {args.part}: {module_name} has no main(json) entry point")
     return int(module.main(args.json))
