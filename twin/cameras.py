@@ -30,6 +30,9 @@ if TYPE_CHECKING:
 
 NOISE_MODELS = ("default", "off")
 CAMERA_NAMES = ("left", "right")
+#: the second stereo rig's cameras, in the hand's scene (:mod:`metatwin.twin.hand`), posed as
+#: ``left``/``right`` by :func:`camera_pose` about the palm's centre
+PALM_CAMERA_NAMES = ("palm_left", "palm_right")
 
 
 @dataclass(frozen=True)
@@ -120,6 +123,16 @@ def default_camera(sample: Sample) -> CameraSpec:
     extent_mm = 1.7 * max(sample.sample.length_mm, sample.sample.width_mm, 18.0)
     spec = CameraSpec()
     distance = extent_mm / (2.0 * math.tan(math.radians(spec.fovy_deg) / 2.0))
+    return replace(spec, distance_mm=round(distance, 2))
+
+
+def camera_for_extent(extent_mm: float) -> CameraSpec:
+    """The default pair for a scene whose region of interest spans ``extent_mm`` (mm): placed so
+    that the view height at that plane is 1.7x the extent (as :func:`default_camera`)."""
+    if not extent_mm > 0:
+        raise ConfigError(f"camera: the view's extent must be > 0 mm, got {extent_mm!r}")
+    spec = CameraSpec()
+    distance = 1.7 * extent_mm / (2.0 * math.tan(math.radians(spec.fovy_deg) / 2.0))
     return replace(spec, distance_mm=round(distance, 2))
 
 

@@ -31,11 +31,14 @@ _FLIP = np.diag([1.0, -1.0, -1.0])
 class StereoRenderer:
     """Renders the stereo pair of a model; one instance per (model, camera spec).
 
-    ``rng`` drives the sensor noise (seeded from ``camera.seed`` when not given). Use as a context
+    ``rng`` drives the sensor noise (seeded from ``camera.seed`` when not given); ``names``: the
+    model's (left, right) cameras (default ``left``, ``right``: the sample's pair; a scene with a
+    second rig names its own, e.g. the hand's ``palm_left``, ``palm_right``). Use as a context
     manager or call :meth:`close` to free the GL context.
     """
 
-    def __init__(self, model: mujoco.MjModel, camera: CameraSpec, rng: np.random.Generator | None = None):
+    def __init__(self, model: mujoco.MjModel, camera: CameraSpec, rng: np.random.Generator | None = None,
+                 names: tuple[str, str] = CAMERA_NAMES):
         w, h = camera.image_size
         if w > model.vis.global_.offwidth or h > model.vis.global_.offheight:
             raise ConfigError(
@@ -43,7 +46,8 @@ class StereoRenderer:
                 f"{model.vis.global_.offwidth}x{model.vis.global_.offheight} (visual/global offwidth)"
             )
         self._ids = []
-        for name in CAMERA_NAMES:
+        self.names = tuple(names)
+        for name in self.names:
             cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
             if cid < 0:
                 raise ConfigError(f"render: the model has no camera named '{name}' (see metatwin.twin.models.scene)")
@@ -60,8 +64,10 @@ class StereoRenderer:
         self._distortion_map = distortion_map(camera)
 
     def render_ideal(self, data: mujoco.MjData, name: str) -> Image:
-        """One camera's ideal (H, W, 3) RGB uint8 render (pinhole, no sensor model)."""
-        self._renderer.update_scene(data, camera=self._ids[CAMERA_NAMES.index(name)], scene_option=self._option)
+        """One camera's ideal (H, W, 3) RGB uint8 render (pinhole, no sensor model); ``name``:
+        ``left``/``right`` or the model's own name of that camera."""
+        side = CAMERA_NAMES.index(name) if name in CAMERA_NAMES else self.names.index(name)
+        self._renderer.update_scene(data, camera=self._ids[side], scene_option=self._option)
         return np.asarray(self._renderer.render(), dtype=np.uint8)
 
     def render_view(self, data: mujoco.MjData, name: str, frames: int = 1) -> Image:
