@@ -96,11 +96,14 @@ class RunLog:
     Camera images are logged for the points a controller chose (``kind == "iterate"``), every
     ``images_every``-th of them, never for finite-difference or identification probes (a 4x4
     experiment-driven run measures ~500 probes: their images would make the file ~0.3 GB).
+    ``layout``: the recording's default blueprint instead of :func:`blueprint` (a tracking run's
+    hand-and-sample layout, :func:`metatwin.control.tracking.record.tracking_blueprint`).
     """
 
     def __init__(self, path: str | Path, sample: Sample, controllers: Sequence[str],
                  current_matrix_ma_per_v: NDArray[np.float64], *, recording_name: str = "metatwin run",
-                 jpeg_quality: int = 85, images_every: int = 1, surface: bool = True) -> None:
+                 jpeg_quality: int = 85, images_every: int = 1, surface: bool = True,
+                 layout: rrb.Blueprint | None = None) -> None:
         self.path = Path(path)
         self.sample = sample
         self.current_matrix = np.asarray(current_matrix_ma_per_v, dtype=float)
@@ -110,7 +113,7 @@ class RunLog:
         self.targets: dict[str, NDArray[np.float64]] = {}
         self._iterates: dict[str, int] = {}
         self.rec = rr.RecordingStream("metatwin", recording_id=None)
-        self.rec.save(self.path, default_blueprint=blueprint(controllers))
+        self.rec.save(self.path, default_blueprint=layout if layout is not None else blueprint(controllers))
         self.rec.send_recording_name(recording_name)
         self._triangles = grid_triangles(21)
         if surface and not self.surface:

@@ -57,7 +57,10 @@ class RunOutput:
 
 
 def scenario_target(scn: Scenario, sample: Sample) -> np.ndarray:
-    """(K,) target node displacements (mm) of the scenario (a sequence's: its first frame's)."""
+    """(K,) target node displacements (mm) of the scenario (a sequence's: its first frame's; a
+    tracking run's: the hand's rest pose, the zero of every palm displacement)."""
+    if scn.tracking is not None:
+        return np.zeros(sample.n_nodes)
     if scn.sequence is not None:
         return np.asarray(scn.sequence.targets(sample)[0])
     if scn.target.file:
@@ -173,6 +176,10 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
         raise ConfigError(f"--video: {scn.path} has no [sequence]; allowed: a sequence scenario")
     if scn.sequence is not None and backend == "rig":
         raise ConfigError(f"{scn.path}: a [sequence] plays on the twin's clock; allowed: --backend twin or hil")
+    if scn.tracking is not None:
+        from metatwin.control.tracking.run import check_tracking
+
+        check_tracking(scn, backend)
     step = operator_step(scn, backend)
     if step and pause is None:
         raise ConfigError(f"{scn.path}: the perturbation is the operator's on the rig ({step}); "
@@ -185,9 +192,14 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
     feasible = scenario_feasible_set(scn)
     target = scenario_target(scn, sample)
     rng = np.random.default_rng(scn.seed)
-    shown = ["sequence"] if scn.sequence is not None else scn.controllers
+    shown = ["sequence"] if scn.sequence is not None else ["tracking"] if scn.tracking is not None else scn.controllers
+    layout = None
+    if scn.tracking is not None:
+        from metatwin.control.tracking.record import tracking_blueprint
+
+        layout = tracking_blueprint()
     log = RunLog(folder / "run.rrd", sample, shown, feasible.current_matrix_ma_per_v[: len(sample.beams)],
-                 recording_name=f"{scn.name} on {backend}")
+                 recording_name=f"{scn.name} on {backend}", layout=layout)
     summary: dict[str, Any] = {"scenario": scn.name, "backend": backend, "sample": sample.name,
                                "target": target_summary(target, sample.length_mm), "controllers": []}
     pool = None
@@ -239,7 +251,12 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
 
                 summary.update(run_sequence(scn, plant_backend, measure, model, feasible, sample, log, sink,
                                             progress, video))
-            for name in () if scn.sequence is not None else scn.controllers:
+            if scn.tracking is not None:
+                from metatwin.control.tracking.run import run_tracking
+
+                summary.update(run_tracking(scn, plant_backend, measure, model, feasible, sample, log, sink,
+                                            progress, backend, folder, pause))
+            for name in () if scn.sequence is not None or scn.tracking is not None else scn.controllers:
                 plant_backend.reset()
                 log.target(name, target)
                 log.text(f"{name}: start", name)

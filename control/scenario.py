@@ -26,6 +26,8 @@ line naming the file, the key, the bad value and what is allowed. The layout::
                    sample as made, so plant and reference twin both have them (checked here)
     [sequence]     a target in time instead of [target]: fps, duration_s, generator, params, mode, ...
                    (metatwin.control.sequences.config)
+    [tracking]     a moving hand's palm as the target instead of [target]: gestures, fps, controller,
+                   descent, max_iterations, gain, ... (metatwin.control.tracking.config)
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from metatwin.control.config import choice, literal, number, parse_section, set_
 from metatwin.control.experiment import ExperimentConfig
 from metatwin.control.sequences.config import Sequence, parse_sequence
 from metatwin.control.targets import shape_names
+from metatwin.control.tracking.config import Tracking, parse_tracking
 from metatwin.core.errors import ConfigError
 from metatwin.core.overrides import apply_overrides
 from metatwin.core.samples import PRESETS, Sample, get_sample
@@ -142,6 +145,7 @@ class Scenario:
     sim: tuple[tuple[str, Any], ...] = ()
     sequence: Sequence | None = None
     material: tuple[tuple[str, Any], ...] = ()
+    tracking: Tracking | None = None
 
     def sample_spec(self) -> Sample:
         """The scenario's sample: its preset with the ``[pi]``, ``[au]`` and ``[serpentine]`` keys."""
@@ -149,12 +153,13 @@ class Scenario:
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved scenario (every default filled in), JSON-ready."""
-        seq = self.sequence
-        out = dataclasses.asdict(dataclasses.replace(self, sequence=None))
+        seq, trk = self.sequence, self.tracking
+        out = dataclasses.asdict(dataclasses.replace(self, sequence=None, tracking=None))
         out["camera"] = dict(self.camera)
         out["hil"] = dict(self.hil)
         out["sim"] = dict(self.sim)
         out["sequence"] = None if seq is None else seq.to_dict()
+        out["tracking"] = None if trk is None else trk.to_dict()
         del out["material"]
         for key, value in self.material:
             section, _, leaf = key.partition(".")
@@ -220,7 +225,7 @@ def _resolved_tables(text: str, src: Path) -> dict[str, Any]:
 def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     """Check the parsed tables ``raw`` (see :func:`load_scenario`)."""
     top_keys = {f.name for f in dataclasses.fields(TopConfig)}
-    known = top_keys | set(SECTIONS) | set(PASS_THROUGH) | set(MATERIAL) | {"sequence"}
+    known = top_keys | set(SECTIONS) | set(PASS_THROUGH) | set(MATERIAL) | {"sequence", "tracking"}
     for key in raw:
         if key not in known:
             raise ConfigError(f"{source}: unknown key '{key}'; allowed keys are: {', '.join(sorted(known))}")
@@ -268,10 +273,13 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     if mdl.file and not Path(mdl.file).is_absolute():
         mdl = dataclasses.replace(mdl, file=str(path.parent / mdl.file))
     sequence = parse_sequence(raw["sequence"], source, path, sample) if "sequence" in raw else None
+    tracking = parse_tracking(raw["tracking"], source, path) if "tracking" in raw else None
+    if tracking is not None and sequence is not None:
+        raise ConfigError(f"{source}: keys 'sequence' and 'tracking' are both set; allowed: one of them")
     return Scenario(
         str(path), top.name or path.stem, top.description, top.sample, top.seed, top.controllers,
         sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
-        passthrough["camera"], passthrough["hil"], passthrough["sim"], sequence, tuple(material),
+        passthrough["camera"], passthrough["hil"], passthrough["sim"], sequence, tuple(material), tracking,
     )
 
 
