@@ -9,7 +9,9 @@ sources stand in for the cameras: :class:`FolderReplay` replays image pairs from
 and :func:`open_video_replay` two video files through the same ``VideoCapture`` code as the
 cameras (rewinding at the end, or not). Every source returns :class:`StereoShot` with RGB uint8
 images (OpenCV's BGR is converted here, once). :func:`parse_sources` turns the text a user
-writes (``"0,1"``, ``"left.avi,right.avi"``, a folder) into a source.
+writes (``"0,1"``, ``"left.avi,right.avi"``, a folder) into a source. A second pair (the hand's
+palm cameras of a tracking run) is opened the same way from its own text, and
+:func:`check_distinct` refuses one that shares a camera with the first.
 """
 
 from __future__ import annotations
@@ -239,6 +241,24 @@ def parse_sources(text: str, *, width: int | None = None, height: int | None = N
         return open_video_replay(str(left), str(right), loop=True)
     specs = [CameraSpec(x, width, height, fps, exposure) for x in (left, right)]
     return open_stereo(specs[0], specs[1])
+
+
+def _devices(text: str) -> set[str]:
+    """The devices, files and folders a source text names (resolved paths, device indices)."""
+    out = set()
+    for part in (p.strip() for p in text.split(",")):
+        if part:
+            out.add(part if part.isdigit() else str(Path(part).resolve()))
+    return out
+
+
+def check_distinct(first: str, second: str, first_key: str = "first", second_key: str = "second") -> None:
+    """Refuse two stereo sources (texts for :func:`parse_sources`) that share a camera, file or
+    folder: a second pair (the hand's, beside the sample's) needs cameras of its own."""
+    shared = sorted(_devices(first) & _devices(second))
+    if shared:
+        raise ConfigError(f"{second_key} '{second}' shares {shared[0]!r} with {first_key} '{first}'; allowed: "
+                          "cameras of its own")
 
 
 def _read_rgb(path: Path) -> NDArray[np.uint8]:

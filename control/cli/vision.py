@@ -1,9 +1,11 @@
 """``metatwin calibrate`` and ``metatwin measure``: the stereo pipeline on the command line.
 
-- ``metatwin calibrate --out FILE [--backend twin|rig] [--images DIR] [--sample S] ...``: board
-  poses rendered by the twin's cameras, captured live from the rig's cameras (a prompt per pose),
-  or read from a folder of image pairs; writes one OpenCV FileStorage YAML file, or refuses (exit
-  2, one line) when the RMS, the coverage or the spread of board tilts is poor.
+- ``metatwin calibrate --out FILE [--backend twin|rig] [--scene sample|hand] [--images DIR] [--sample S] ...``:
+  board poses rendered by the twin's cameras, captured live from the rig's cameras (a prompt per
+  pose), or read from a folder of image pairs; writes one OpenCV FileStorage YAML file, or refuses
+  (exit 2, one line) when the RMS, the coverage or the spread of board tilts is poor. ``--scene
+  hand`` calibrates the second pair, the palm cameras of a tracking run, with the palm rig's board
+  (7 x 8 squares of 8 mm unless ``--square-mm`` says otherwise).
 - ``metatwin measure LEFT RIGHT --calibration CAL --reference REFDIR [--sample S] [--json]``: node
   displacements (mm, node order of ``metatwin settle``) of a stereo pair against the flat reference
   pair ``REFDIR/left.png`` + ``REFDIR/right.png``; exit 1 when the frame is rejected as a whole.
@@ -36,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
                    help="twin: render board poses; rig: live cameras, a prompt per pose (default twin)")
     p.add_argument("--images", metavar="DIR", help="calibrate from image pairs left_<tag>.png/right_<tag>.png")
     p.add_argument("--sample", default="4x4", help="sample preset whose twin cameras are calibrated (twin)")
+    p.add_argument("--scene", default="sample", choices=("sample", "hand"),
+                   help="which pair: the sample's (default) or the hand's palm cameras of a tracking run")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="twin camera override, e.g. camera.width_px=640, camera.noise=off (repeatable)")
     p.add_argument("--poses", type=int, default=20, help="board poses (default 20)")
@@ -45,7 +49,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg,
     p.add_argument("--distortion", choices=DISTORTIONS, default=None,
                    help="free distortion terms (default: none for the twin, k1 for real images)")
     p.add_argument("--board", default="7x8", metavar="NXxNY", help="board squares (default 7x8, the paper's)")
-    p.add_argument("--square-mm", type=float, default=2.0, help="board square side in mm (default 2)")
+    p.add_argument("--square-mm", type=float, default=None,
+                   help="board square side in mm (default 2; 8 with --scene hand)")
     p.add_argument("--left", default="0", help="rig: left camera (device index, file or URL; default 0)")
     p.add_argument("--right", default="1", help="rig: right camera (default 1)")
     p.add_argument("--width", type=int, default=None, help="rig: requested frame width (px)")
@@ -81,7 +86,8 @@ def _board(args: argparse.Namespace) -> Any:
     parts = args.board.lower().split("x")
     if len(parts) != 2 or not all(x.isdigit() for x in parts):
         raise ConfigError(f"--board: expected squares as NXxNY (e.g. 7x8), got '{args.board}'")
-    return BoardSpec(int(parts[0]), int(parts[1]), float(args.square_mm))
+    square = args.square_mm if args.square_mm is not None else 8.0 if args.scene == "hand" else 2.0
+    return BoardSpec(int(parts[0]), int(parts[1]), float(square))
 
 
 def _calibrate(args: argparse.Namespace) -> int:
@@ -102,6 +108,10 @@ def _calibrate(args: argparse.Namespace) -> int:
     if args.images:
         pairs = _pairs_from_folder(args.images)
         source, distortion, thorough = f"images in {args.images}", args.distortion or "k1", True
+    elif args.backend == "twin" and args.scene == "hand":
+        pairs, camera = _pairs_from_hand(args, board)
+        distortion = args.distortion or ("none" if camera.k1 == 0 and camera.k2 == 0 else "k1k2")
+        source, thorough = "twin palm cameras (hand scene)", False
     elif args.backend == "twin":
         if board != BoardSpec():
             raise ConfigError("--board/--square-mm: the twin renders the paper's board (7x8 squares of 2 mm)")
@@ -156,6 +166,25 @@ def _pairs_from_twin(args: argparse.Namespace) -> tuple[list[tuple[np.ndarray, n
     camera = camera_for(sample, overrides)
     return render_board_pairs(sample, camera, args.poses, seed=args.seed,
                               frames_per_pose=args.frames_per_pose), camera
+
+
+def _pairs_from_hand(args: argparse.Namespace, board: Any) -> tuple[list[tuple[np.ndarray, np.ndarray]], Any]:
+    """Board poses rendered in the hand scene's palm pair (``--set camera.*``: that pair's overrides)."""
+    from metatwin.control.tracking.hands import render_board_pairs
+    from metatwin.core.overrides import apply_overrides, parse_assignments
+    from metatwin.twin.hand import HAND_BOARD, default_hand_camera
+
+    if (board.squares_x, board.squares_y, board.square_mm) != (HAND_BOARD.squares_x, HAND_BOARD.squares_y,
+                                                               HAND_BOARD.square_mm):
+        raise ConfigError("--board/--square-mm: the twin's hand scene renders the palm rig's board (7x8 squares "
+                          f"of {HAND_BOARD.square_mm:g} mm)")
+    overrides = parse_assignments(args.set)
+    other = sorted(k for k in overrides if not k.startswith("camera."))
+    if other:
+        raise ConfigError(f"--set {other[0]}: with --scene hand only camera.* keys (the palm pair's) are allowed")
+    camera = apply_overrides(default_hand_camera(), {k.removeprefix("camera."): v for k, v in overrides.items()},
+                             source="--set camera")
+    return render_board_pairs(camera, args.poses, seed=args.seed, frames_per_pose=args.frames_per_pose), camera
 
 
 def _pairs_from_rig(args: argparse.Namespace, board: Any) -> list[tuple[np.ndarray, np.ndarray]]:
