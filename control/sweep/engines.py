@@ -15,9 +15,10 @@ second of the driver's death.
 
 ``ray``: each case is a Ray task (``num_cpus = 1``, ``max_retries = retries``,
 ``retry_exceptions = False``: Ray re-runs a task whose worker or node died, never one that raised).
-With ``address`` it joins that cluster (``ray.init(address=...)``); without, it starts a local
-Ray with ``num_cpus = workers``, no dashboard and its logs in a temporary folder, and shuts it
-down at the end.
+With ``address`` it joins that cluster (``ray.init(address=...)``), whose workers run with the
+environment of their node's ``ray start`` (Ray sets ``OMP_NUM_THREADS`` to a task's CPUs, 1,
+which OpenBLAS and MKL follow); without, it starts a local Ray with ``num_cpus = workers``, no
+dashboard and its logs in a temporary folder, and shuts it down at the end.
 """
 
 from __future__ import annotations
@@ -167,13 +168,15 @@ def run_ray(tasks: Sequence[CaseTask], workers: int, retries: int, address: str 
             from None
     started, tmp = False, None
     if not ray.is_initialized():
-        opts: dict[str, Any] = {"runtime_env": {"env_vars": thread_env()}, "log_to_driver": False,
-                                "logging_level": logging.WARNING}
+        opts: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
+        saved = {k: os.environ.get(k) for k in THREAD_VARS}
         try:
             if address:
                 ray.init(address=address, **opts)
             else:
-                # Ray's sockets live in its temp folder: a short path (unix sockets allow ~100 bytes)
+                # the local Ray's processes inherit this environment (a runtime_env would cost a
+                # runtime-env agent per worker); Ray's sockets live in its temp folder: a short path
+                os.environ.update(thread_env())
                 tmp = tempfile.mkdtemp(prefix="mtray-", dir="/tmp" if os.path.isdir("/tmp") else None)
                 ray.init(num_cpus=workers, include_dashboard=False, _temp_dir=tmp, **opts)
         except (ConnectionError, RuntimeError, ValueError) as exc:
@@ -181,6 +184,12 @@ def run_ray(tasks: Sequence[CaseTask], workers: int, retries: int, address: str 
                 shutil.rmtree(tmp, ignore_errors=True)
             where = f"the Ray cluster at {address}" if address else "a local Ray"
             raise ConfigError(f"--engine ray: cannot start or join {where} ({one_line(exc)})") from None
+        finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
         started = True
     remote = ray.remote(run_case).options(num_cpus=1, max_retries=retries, retry_exceptions=False)
     pending = collections.deque(tasks)

@@ -203,6 +203,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, engine: str = "local", wo
     version, commit = metatwin_version(), git_commit()
     if old is not None:
         _check_same(store, old, cases)
+        store.clean()
         old.setdefault("sessions", []).append({"started_utc": _now(), "engine": engine,
                                                "metatwin_version": version, "git_commit": commit})
         store.write_json(store.manifest, old)

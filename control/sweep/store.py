@@ -161,6 +161,22 @@ class Store:
         """Every row as one table, read as any reader does (the dataset folder)."""
         return pq.read_table(self.results)
 
+    def clean(self) -> list[Path]:
+        """Remove what an interrupted session left half-written (hidden temporary files and
+        folders); returns what was removed. Call only while no other driver writes here."""
+        gone = []
+        for folder in (self.results, self.cases, self.root):
+            if not folder.is_dir():
+                continue
+            for p in folder.glob(".*"):
+                if ".tmp-" in p.name or ".old-" in p.name:
+                    if p.is_dir():
+                        shutil.rmtree(p, ignore_errors=True)
+                    else:
+                        p.unlink(missing_ok=True)
+                    gone.append(p)
+        return gone
+
     # ----- case folders --------------------------------------------------------------------------
     def write_case(self, case_id: str, files: dict[str, bytes]) -> Path:
         """The case's run folder ``cases/<id>/`` from ``files``, replacing any earlier attempt's."""
