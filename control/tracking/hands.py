@@ -6,10 +6,12 @@ of two real cameras. Both are sources of palm frames on a clock; the tracking lo
   palm pair, like a recording of the hand processed frame by frame (the paper's semi-real-time
   scheme). Each frame's capture comes with the markers' ground truth.
 - :class:`CameraHand` (rig): the palm pair is two more real cameras
-  (:func:`metatwin.rig.cameras.parse_sources`: device indices, video files or a replay folder);
+  (:func:`metatwin.rig.cameras.parse_sources`: device indices, video files or a replay folder; a
+  replay is a recording of the hand, played one pair per frame like the twin's hand);
   the schedule runs on the wall clock from the first frame, the operator is told which gesture to
-  make when it starts, and each frame is captured when the loop is ready for it (no earlier than
-  its slot ``k / fps``; slots that passed while the loop worked are skipped).
+  make when it starts, and each frame is captured when the loop is ready for it, no earlier than
+  its slot ``k / fps`` (slots that passed while the loop worked are skipped), its time the instant
+  of its capture.
 
 :func:`render_board_pairs` renders checkerboard poses in the palm pair for its calibration
 (``metatwin calibrate --backend twin --scene hand``).
@@ -28,6 +30,7 @@ from numpy.typing import NDArray
 
 from metatwin.core.backend import Frame
 from metatwin.core.errors import ConfigError
+from metatwin.twin.gestures import REST
 
 __all__ = ["CameraHand", "HandFrame", "TwinHand", "render_board_pairs"]
 
@@ -76,17 +79,19 @@ class TwinHand:
 class CameraHand:
     """The operator's hand seen by a real stereo source (anything with ``capture()`` giving
     ``left``/``right`` RGB images and their times, and ``close()``); ``prompt`` is told what to do
-    (the gesture to make, when it starts); ``clock``/``sleep`` the wall clock (s)."""
-
-    live = True
+    (the gesture to make, when it starts); ``clock``/``sleep`` the wall clock (s). ``live``: the
+    cameras film the hand now (frames on the wall clock); otherwise the source replays a recording
+    of it (a folder or video files), one pair per frame at ``k / fps`` of the recording's clock."""
 
     def __init__(self, source: Any, schedule: Any, prompt: TextIO | None = None,
-                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep) -> None:
+                 clock: Callable[[], float] = time.perf_counter, sleep: Callable[[float], None] = time.sleep,
+                 live: bool = True) -> None:
         self.source = source
         self.schedule = schedule
         self.prompt = prompt
         self.clock = clock
         self.sleep = sleep
+        self.live = live
 
     def reset(self) -> None:
         self._say("hold the hand at rest (palm flat, fingers straight) over the palm cameras")
@@ -96,27 +101,35 @@ class CameraHand:
         return Frame(shot.left, shot.right, np.zeros(0), shot.t_left_s, shot.t_right_s)
 
     def frames(self, fps: float) -> Iterator[HandFrame]:
-        """Frames on the wall clock from the first one: slot k at ``k / fps``; a slot the loop
-        missed is skipped, so each frame is the hand as it is when the loop asks."""
-        start = self.clock()
-        k, last = 0, ""
-        while k / fps <= self.schedule.duration_s + 1e-9:
+        """Frames on the wall clock from the first one (the rest pose, t = 0), each at the instant
+        it is captured: the next slot ``k / fps`` is waited for; when the loop comes back after
+        it, the hand is captured at once (the slots it missed are skipped). A replay: one pair
+        per frame, frame k at ``k / fps``."""
+        if not self.live:
+            for t in self.schedule.frame_times(fps):
+                wall = self.clock()
+                yield HandFrame(self.schedule.gesture_at(float(t)), float(t), self.capture(), wall)
+            return
+        self._say("hold the hand at rest")
+        start = self.clock()  # the first frame is the rest pose at t = 0; the gestures start with it
+        yield HandFrame(REST, 0.0, self.capture(), start)
+        k, last = 1, REST
+        end = self.schedule.duration_s + 1e-9
+        while k / fps <= end:
             now = self.clock() - start
             if now < k / fps:
                 self.sleep(k / fps - now)
-            else:
-                k = max(k, math.ceil(now * fps - 1e-9))
-                if k / fps > self.schedule.duration_s + 1e-9:
-                    break
-            t = k / fps
+            t = self.clock() - start
+            if t > end:
+                break
             gesture = self.schedule.gesture_at(t)
             if gesture != last:
-                self._say(f"t = {t:.1f} s: make the gesture '{gesture}'" if gesture != "rest"
+                self._say(f"t = {t:.1f} s: make the gesture '{gesture}'" if gesture != REST
                           else "hold the hand at rest")
                 last = gesture
             wall = self.clock()
             yield HandFrame(gesture, t, self.capture(), wall)
-            k += 1
+            k = max(k + 1, math.floor(t * fps + 1e-9) + 1)
 
     def _say(self, text: str) -> None:
         if self.prompt is not None:

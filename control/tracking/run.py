@@ -82,7 +82,9 @@ def _open_hand(scn: Scenario, backend: str, progress: TextIO | None) -> tuple[An
 
         cam = dict(scn.tracking.camera)
         source = parse_sources(cfg.cameras, width=cam.get("width_px"), height=cam.get("height_px"))
-        return CameraHand(source, sched, prompt=progress), cal
+        parts = [Path(p.strip()) for p in cfg.cameras.split(",")]
+        replay = (len(parts) == 1 and parts[0].is_dir()) or all(p.is_file() for p in parts)
+        return CameraHand(source, sched, prompt=progress, live=not replay), cal
     from metatwin.control.vision.twin_source import ideal_calibration
     from metatwin.twin.hand import HandSpec, HandTwin
 
