@@ -227,3 +227,43 @@ def test_a_case_with_a_bad_value_is_one_failed_row_and_the_sweep_goes_on(tmp_pat
     assert row["failure"] == "error" and row["attempts"] == 1
     again = sweep_json(f, "--out", out, "--resume")  # a deterministic failure is not run again
     assert (again["ran"], again["skipped"], again["failed"]) == (0, 2, 1)
+
+
+@pytest.mark.slow
+def test_a_sweep_joins_a_running_cluster_at_its_address(smoke_local, tmp_path, no_ray_left):
+    """``ray start --head`` as a user starts a cluster, then ``--engine ray --address``; the head's
+    processes are stopped by their pids (``ray stop`` would stop every Ray on the machine)."""
+    pytest.importorskip("ray")
+    psutil = pytest.importorskip("psutil")
+    import socket
+    import tempfile
+
+    _, res, _ = smoke_local
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    temp = tempfile.mkdtemp(prefix="mtray-head-", dir="/tmp")
+    ray_cli = Path(sys.executable).with_name("ray")
+    env = {**os.environ, "RAY_worker_niceness": "0"}
+    subprocess.run([str(ray_cli), "start", "--head", f"--port={port}", "--num-cpus=1", "--include-dashboard=false",
+                    f"--temp-dir={temp}", "--disable-usage-stats"], check=True, env=env, capture_output=True,
+                   timeout=300)
+    try:
+        copy = tmp_path / "joined"
+        shutil.copytree(smoke_local[0], copy)
+        (copy / "results.parquet" / "c0001.parquet").unlink()
+        result = run_sweep(load_sweep(SMOKE), copy, engine="ray", address=f"127.0.0.1:{port}", resume=True,
+                           progress=None)
+        assert (result.ran, result.failed) == (1, 0)
+        entries = {c["id"]: numbers(c) for c in case_entries(result)}
+        assert entries["c0001"] == numbers(res["cases"][1])
+    finally:
+        procs = [p for p in psutil.process_iter(["cmdline"]) if temp in " ".join(p.info["cmdline"] or [])]
+        for p in procs:
+            with contextlib.suppress(psutil.Error):
+                p.terminate()
+        _, alive = psutil.wait_procs(procs, timeout=20)
+        for p in alive:
+            with contextlib.suppress(psutil.Error):
+                p.kill()
+        shutil.rmtree(temp, ignore_errors=True)

@@ -18,7 +18,8 @@ second of the driver's death.
 With ``address`` it joins that cluster (``ray.init(address=...)``), whose workers run with the
 environment of their node's ``ray start`` (Ray sets ``OMP_NUM_THREADS`` to a task's CPUs, 1,
 which OpenBLAS and MKL follow); without, it starts a local Ray with ``num_cpus = workers``, no
-dashboard and its logs in a temporary folder, and shuts it down at the end.
+dashboard, its logs in a temporary folder and its workers at the driver's priority (Ray's default
+``RAY_worker_niceness`` is 15), and shuts it down at the end.
 """
 
 from __future__ import annotations
@@ -44,6 +45,9 @@ __all__ = ["ENGINES", "Outcome", "run_local", "run_ray", "thread_env"]
 
 ENGINES = ("local", "ray")
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+#: Ray starts its workers at nice 15 by default, which starves them on a machine shared with
+#: other work; a local Ray's workers run at the driver's priority
+NICENESS = "RAY_worker_niceness"
 
 
 @dataclass
@@ -169,7 +173,7 @@ def run_ray(tasks: Sequence[CaseTask], workers: int, retries: int, address: str 
     started, tmp = False, None
     if not ray.is_initialized():
         opts: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
-        saved = {k: os.environ.get(k) for k in THREAD_VARS}
+        saved = {k: os.environ.get(k) for k in (*THREAD_VARS, NICENESS)}
         try:
             if address:
                 ray.init(address=address, **opts)
@@ -177,6 +181,7 @@ def run_ray(tasks: Sequence[CaseTask], workers: int, retries: int, address: str 
                 # the local Ray's processes inherit this environment (a runtime_env would cost a
                 # runtime-env agent per worker); Ray's sockets live in its temp folder: a short path
                 os.environ.update(thread_env())
+                os.environ.setdefault(NICENESS, "0")
                 tmp = tempfile.mkdtemp(prefix="mtray-", dir="/tmp" if os.path.isdir("/tmp") else None)
                 ray.init(num_cpus=workers, include_dashboard=False, _temp_dir=tmp, **opts)
         except (ConnectionError, RuntimeError, ValueError) as exc:
