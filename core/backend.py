@@ -3,7 +3,8 @@
 A backend applies a port-voltage vector (checked against its limits before anything moves), waits
 until the surface has settled, captures a stereo frame, resets, and closes into the safe state.
 The loops never know which backend they drive. A twin frame may carry ground truth that only the
-error report reads.
+error report reads. A sequence plays on a :class:`Clocked` backend (the device's own clock: the
+twin, HIL) or a :class:`Streamed` one (the wall clock: the rig).
 """
 
 from __future__ import annotations
@@ -125,3 +126,22 @@ class Clocked(Protocol):
     def advance(self, dt_ms: float) -> None: ...
 
     def static_dz_mm(self) -> NDArray[np.float64]: ...
+
+
+@runtime_checkable
+class Streamed(Protocol):
+    """A backend that plays a schedule on the wall clock (the rig: no device clock to drive).
+    ``stream_open(period_ms)`` starts a stream of one frame every ``period_ms`` (refused before
+    anything moves where the period is not well under the link's watchdog);
+    ``stream_switch(volts)`` applies the volts now as the stream's next frame (checked as
+    ``apply``, no settle pause) and returns those applied; ``stream_capture()`` captures a
+    stereo frame now, with its timestamps (monotonic s); ``stream_close()`` ends the stream in the
+    safe state. The link holds each frame at most a few periods: a stalled stream goes safe."""
+
+    def stream_open(self, period_ms: float) -> None: ...
+
+    def stream_switch(self, volts: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+    def stream_capture(self) -> Frame: ...
+
+    def stream_close(self) -> None: ...

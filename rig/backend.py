@@ -5,6 +5,13 @@ pause (paper: 0.1 s) and returns the quantised volts the server applied. ``captu
 the server whether it still holds that command; if the watchdog or a reconnect dropped it to the
 safe state, the same command is resent by its sequence number and the settle pause repeated, so a
 frame always shows the commanded state. ``close`` drives the safe state and releases everything.
+
+A schedule plays on the wall clock (:class:`metatwin.core.backend.Streamed`): ``stream_open``
+checks that the frame period is well under the server's watchdog (at most a quarter of it),
+``stream_switch`` sends each frame as a ``stream`` message held by the server at most
+:data:`STALL_PERIODS` periods (a stalled stream goes safe; the watchdog stays armed),
+``stream_capture`` grabs the cameras at once (timestamped, no settle pause), and
+``stream_close`` ends the stream in the safe state.
 """
 
 from __future__ import annotations
@@ -24,6 +31,10 @@ from metatwin.rig.client import ClientOptions, RigClient, link_access
 from metatwin.rig.protocol import parse_host_port
 
 DEFAULT_SETTLE_S = 0.1
+#: a streamed frame holds at most this many frame periods before the server drives the safe state
+STALL_PERIODS = 3.0
+#: the frame period of a stream may be at most this fraction of the server's watchdog
+PERIOD_OF_WATCHDOG = 0.25
 
 
 class RigBackend:
@@ -46,6 +57,8 @@ class RigBackend:
         self._volts = np.asarray(client.safe().volts, dtype=float)
         self.resends = 0
         self._closed = False
+        self._stall_ms: float | None = None  # while a stream is open: each frame's stall_ms
+        self.stream_acks: list[tuple[float, float | None]] = []  # (client send time, server write time) s
 
     @property
     def n_ports(self) -> int:
@@ -72,6 +85,38 @@ class RigBackend:
     def reset(self) -> None:
         self._volts = self.client.safe().volts
         self._sleep(self.settle_s)
+
+    # ----- a schedule on the wall clock (core.backend.Streamed) -----------------------------------
+    def stream_open(self, period_ms: float) -> None:
+        """Start streaming one frame every ``period_ms`` (ms); ConfigError, with nothing sent, when
+        the period is not at most PERIOD_OF_WATCHDOG of the server's watchdog."""
+        watchdog_ms = float(self.client.welcome.get("watchdog_ms", 0.0))
+        if not (period_ms > 0 and period_ms <= PERIOD_OF_WATCHDOG * watchdog_ms):
+            raise ConfigError(f"a schedule of one frame every {period_ms:.1f} ms needs a rig watchdog of at least "
+                              f"{period_ms / PERIOD_OF_WATCHDOG:.0f} ms; the server's is {watchdog_ms:.0f} ms "
+                              "(metatwin rig serve --watchdog-ms N, or a higher sequence.fps)")
+        self._stall_ms = min(STALL_PERIODS * period_ms, watchdog_ms)
+        self.stream_acks = []
+
+    def stream_switch(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Send ``volts`` (P,) as the stream's next frame now; return the volts applied."""
+        if self._stall_ms is None:
+            raise ConfigError("stream_switch before stream_open")
+        t = time.monotonic()
+        ack = self.client.stream(volts, self._stall_ms)
+        self.stream_acks.append((t, ack.t_s))
+        self._volts = ack.volts
+        return ack.volts.copy()
+
+    def stream_capture(self) -> Frame:
+        """A stereo frame now, timestamped by the cameras (no settle pause, no resend)."""
+        shot = self.cameras.capture()
+        return Frame(shot.left, shot.right, self._volts.copy(), shot.t_left_s, shot.t_right_s)
+
+    def stream_close(self) -> None:
+        """End the stream: the safe state."""
+        self._stall_ms = None
+        self._volts = self.client.safe().volts
 
     def close(self) -> None:
         if self._closed:

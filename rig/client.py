@@ -5,7 +5,8 @@ its hello (with the rig key: a proof that it holds the key, and it checks the se
 the welcome; :mod:`metatwin.rig.auth`), and sends commands with increasing sequence numbers.
 Every request has a timeout; a broken or silent link is closed and reopened with exponential
 backoff, and the same request (same ``seq``) is sent again: the server acknowledges a repeated
-``seq`` without applying anything twice. Before sending, a voltage command is checked again here:
+``seq`` without applying anything twice. A schedule streams as ``stream`` frames (:meth:`RigClient.stream`),
+each held by the server at most its ``stall_ms``. Before sending, a voltage command is checked again here:
 the drive limits and the beam-current limit (``current_matrix``, from the sample's resistor
 network) and the calibrated range the server announced.
 """
@@ -48,13 +49,15 @@ class ClientOptions:
 @dataclass(frozen=True)
 class Ack:
     """What the server applied: ``volts`` (P,) quantised port volts (V), ``counts`` every
-    channel's count, ``outputs`` the emulated output-pin duties (``None`` on hardware)."""
+    channel's count, ``outputs`` the emulated output-pin duties (``None`` on hardware);
+    ``t_s``: the server's monotonic time of the write (s; stream frames only, else None)."""
 
     seq: int
     volts: NDArray[np.float64]
     counts: tuple[int, ...]
     outputs: tuple[int, ...] | None
     repeat: bool
+    t_s: float | None = None
 
 
 def link_access(rig_key: str | None, rig_ca: str | None) -> tuple[bytes | None, ssl.SSLContext | None]:
@@ -282,7 +285,9 @@ class RigClient:
                     self._request({"type": "safe", "seq": next(self._seq)})
             raise DeviceError(f"rig link: the server reports an applied state outside the limits ({exc}); "
                               "safe state requested") from None
-        ack = Ack(seq, volts, counts, None if outputs is None else tuple(outputs), bool(reply.get("repeat")))
+        t_s = reply.get("t_s")
+        ack = Ack(seq, volts, counts, None if outputs is None else tuple(outputs), bool(reply.get("repeat")),
+                  float(t_s) if isinstance(t_s, int | float) and not isinstance(t_s, bool) else None)
         self.last_ack = ack
         return ack
 
@@ -291,6 +296,21 @@ class RigClient:
         v = self.check(volts)
         seq = next(self._seq)
         self._last_command = {"type": "set", "seq": seq, "volts": v.tolist()}
+        return self._ack(self._request(self._last_command), seq)
+
+    def stream(self, volts: NDArray[np.float64] | list[float], stall_ms: float | None = None) -> Ack:
+        """Apply ``volts`` (P,) (V) now as one frame of a streamed schedule (checked as
+        :meth:`set_volts`): the server writes the safe state when neither the next frame nor a
+        ``set``/``safe`` comes within ``stall_ms`` (ms, at most its watchdog; None: only the
+        watchdog). The ack's ``t_s`` is the server's time of the write."""
+        if not self.welcome.get("stream"):
+            raise DeviceError(f"rig link: the server at {self._where()} does not take streamed schedules "
+                              "(an older metatwin rig server)")
+        v = self.check(volts)
+        seq = next(self._seq)
+        self._last_command = {"type": "stream", "seq": seq, "volts": v.tolist()}
+        if stall_ms is not None:
+            self._last_command["stall_ms"] = float(stall_ms)
         return self._ack(self._request(self._last_command), seq)
 
     def safe(self) -> Ack:

@@ -85,12 +85,15 @@ class HilBackend:
 
     # ----- on a clock, where the plant runs on one (the twin: core.backend.Clocked) ----------------
     def apply_timed(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Send ``volts`` down the rig path now; the volts the emulated outputs give switch the
-        plant on its clock (:class:`~metatwin.core.backend.Clocked`)."""
+        """Send ``volts`` down the rig path now as a frame of a streamed schedule (the ``stream``
+        message of the rig, :meth:`~metatwin.rig.client.RigClient.stream`); the volts the emulated
+        outputs give switch the plant on its clock (:class:`~metatwin.core.backend.Clocked`). The
+        plant's clock is not the wall clock (the twin runs slower than the device), so the frames
+        carry no ``stall_ms``: the server's watchdog (``hil.watchdog_ms``) stays the only timer."""
         if not isinstance(self.plant, Clocked):
             raise ConfigError("hil: the plant does not run on a clock (apply_timed, advance)")
         self._timed = True
-        self._volts = self._drive(self.client.set_volts(volts))
+        self._volts = self._drive(self.client.stream(volts))
         return self._volts.copy()
 
     def advance(self, dt_ms: float) -> None:

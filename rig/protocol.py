@@ -12,7 +12,7 @@ The opening (:mod:`metatwin.rig.auth` has the proofs):
 - client -> server: ``hello`` ``{version, role: "controller"|"monitor", session: str, nonce,
   proof}`` (the client nonce and the client's proof; both left out where ``auth`` is ``"none"``).
 - server -> client: ``welcome`` ``{version, role, sample, n_ports, port_names, volts_min,
-  volts_max, limits, watchdog_ms, emulated, last_seq, proof}`` (the server's proof, ``null``
+  volts_max, limits, watchdog_ms, emulated, last_seq, stream, proof}`` (the server's proof, ``null``
   without a key), or a refusal and the end of the connection. A hello that does not
   authenticate (wrong key, no proof, a replay, anything malformed) always gets the same
   :data:`AUTH_REFUSAL`. One controller at a time (a hello with the current controller's own
@@ -25,9 +25,15 @@ Then, client -> server:
   repeat}``: the quantised volts and the channel counts written (and, with an emulated chip, the
   output-pin duties). A repeated ``seq`` with the same command is acknowledged again (and
   re-written if the rig went safe meanwhile), never applied twice differently.
+- ``stream`` ``{seq, volts, stall_ms}`` -> ``ack`` ``{..., t_s}``: one frame of a schedule the
+  controller streams at its frame rate, applied as ``set`` (and acknowledged with ``t_s``, the
+  server's monotonic time of the write, s). ``stall_ms`` (optional, a positive number of ms up to
+  the watchdog's) is how long the frame may hold: when neither the next frame nor a ``set`` or
+  ``safe`` has come by then, the server writes the safe state (a stalled stream); the watchdog
+  stays armed as for every message. The welcome's ``stream: true`` says the server takes them.
 - ``safe`` ``{seq}`` -> ``ack`` of the safe state. ``ping`` -> ``pong`` ``{seq, safe, holding}``.
-- ``status`` -> ``status`` ``{seq, safe, counts, volts, outputs, controller, watchdog_trips}``;
-  ``counts`` are read back from the chips' registers.
+- ``status`` -> ``status`` ``{seq, safe, counts, volts, outputs, controller, watchdog_trips,
+  stream_stalls}``; ``counts`` are read back from the chips' registers.
 
 Anything malformed or out of range gets ``refused`` ``{seq, code, reason}`` with ``code`` one of
 ``protocol``, ``limit``, ``state``, ``device``, ``auth``, and actuates nothing.
@@ -158,6 +164,23 @@ def get_volts(message: dict[str, Any], n_ports: int) -> list[float]:
             raise ProtocolError(f"'volts'[{i}] must be finite, got {v!r}")
         out.append(f)
     return out
+
+
+def get_stall_s(message: dict[str, Any], watchdog_s: float) -> float | None:
+    """A ``stream`` message's ``stall_ms`` in s (None when absent): a positive finite number of
+    ms, at most the watchdog's ``watchdog_s``."""
+    if message.get("stall_ms") is None:
+        return None
+    raw = message["stall_ms"]
+    try:
+        stall = float(raw) if isinstance(raw, int | float) and not isinstance(raw, bool) else math.nan
+    except OverflowError:
+        stall = math.inf
+    if not (math.isfinite(stall) and stall > 0):
+        raise ProtocolError(f"'stall_ms' must be a positive number of ms, got {str(raw)[:32]}")
+    if stall > watchdog_s * 1e3 + 1e-9:
+        raise ProtocolError(f"'stall_ms' = {stall:g} exceeds the watchdog's {watchdog_s * 1e3:g} ms")
+    return stall / 1e3
 
 
 def peek_seq(message: dict[str, Any]) -> int | None:

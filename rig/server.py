@@ -17,6 +17,9 @@ Safety rules:
   controller disconnects, when the watchdog expires (no valid message from the controller within
   ``--watchdog-ms``; any message, ``ping`` included, feeds it), on any unexpected exception, and on
   SIGTERM/SIGINT or any other exit of :func:`serve`;
+- a ``stream`` frame with ``stall_ms`` holds at most that long: when the next frame (or a
+  ``set``/``safe``) has not come by then, the safe state is written (a stalled stream), while the
+  watchdog stays armed as for every command;
 - a command is checked completely (format, limits, calibration) before anything is written; a
   refusal leaves the outputs as they were;
 - a second controller is refused while one is connected; monitors may only read ``status``.
@@ -124,8 +127,10 @@ class RigServer:
         self.last_seq: int | None = None
         self.last_counts: list[int] | None = None
         self.watchdog_trips = 0
+        self.stream_stalls = 0
         self.n_connections = 0
         self._watchdog: asyncio.TimerHandle | None = None
+        self._stall: asyncio.TimerHandle | None = None  # armed by each stream frame (its stall_ms)
         self._open: dict[asyncio.Task[None], asyncio.StreamWriter] = {}
         self._key = key
         self.tls = tls
@@ -159,6 +164,23 @@ class RigServer:
         if not self.actuator.is_safe:
             self.watchdog_trips += 1
             self.drive_safe(f"watchdog: no command for {self.watchdog_s * 1e3:.0f} ms")
+
+    def _arm_stall(self, stall_s: float | None) -> None:
+        """A stream frame holds at most ``stall_s`` (None: until the watchdog) without the next."""
+        self._stop_stall()
+        if stall_s is not None:
+            self._stall = asyncio.get_running_loop().call_later(stall_s, self._stalled, stall_s)
+
+    def _stop_stall(self) -> None:
+        if self._stall is not None:
+            self._stall.cancel()
+            self._stall = None
+
+    def _stalled(self, stall_s: float) -> None:
+        self._stall = None
+        if not self.actuator.is_safe:
+            self.stream_stalls += 1
+            self.drive_safe(f"stream stalled: no frame within {stall_s * 1e3:.0f} ms")
 
     # ----- messages -------------------------------------------------------------------------
     def _hello_fields(self, msg: dict[str, Any], server_nonce: bytes) -> tuple[str, str, bytes | None]:
@@ -217,7 +239,7 @@ class RigServer:
             "limits": {"min_volts": lim.min_volts, "max_volts": lim.max_volts,
                        "max_current_ma": lim.max_current_ma},
             "watchdog_ms": self.watchdog_s * 1e3, "emulated": self._outputs is not None,
-            "last_seq": self.last_seq if role == "controller" else None, "proof": None,
+            "last_seq": self.last_seq if role == "controller" else None, "stream": True, "proof": None,
         }
 
     def _log_refusal(self, conn: _Conn, why: str) -> None:
@@ -308,16 +330,25 @@ class RigServer:
             return {"type": "status", "seq": self.last_seq, "safe": self.actuator.is_safe,
                     "counts": counts, "volts": self.actuator.amp.to_volts(counts).tolist(),
                     "outputs": self._outputs_now(), "controller": self.controller is not None,
-                    "watchdog_trips": self.watchdog_trips}
-        if kind in ("set", "safe"):
+                    "watchdog_trips": self.watchdog_trips, "stream_stalls": self.stream_stalls}
+        if kind in ("set", "safe", "stream"):
             if conn is not self.controller:
                 return _refused(protocol.peek_seq(msg), "state", "only the controller may actuate")
             seq = protocol.get_seq(msg)
             if kind == "safe":
+                self._stop_stall()
                 return self._command(seq, list(self.actuator.safe_counts))
             volts = protocol.get_volts(msg, self.actuator.n_ports)
-            return self._command(seq, self.actuator.plan(volts))
-        raise ProtocolError(f"unknown message type {kind[:32]!r}; expected hello, set, safe, ping or status")
+            if kind == "set":
+                self._stop_stall()
+                return self._command(seq, self.actuator.plan(volts))
+            stall_s = protocol.get_stall_s(msg, self.watchdog_s)
+            reply = self._command(seq, self.actuator.plan(volts))
+            if reply["type"] == "ack":
+                reply["t_s"] = time.monotonic()
+                self._arm_stall(stall_s)
+            return reply
+        raise ProtocolError(f"unknown message type {kind[:32]!r}; expected hello, set, stream, safe, ping or status")
 
     # ----- connections ----------------------------------------------------------------------
     async def handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -369,6 +400,7 @@ class RigServer:
             if conn is self.controller:
                 self.controller = None
                 self._stop_watchdog()
+                self._stop_stall()
                 self.drive_safe(f"controller {conn.peer} disconnected")
             writer.close()
             with contextlib.suppress(Exception):
@@ -421,6 +453,7 @@ class RigServer:
                     await asyncio.wait(list(self._open), timeout=2.0)
         finally:
             self._stop_watchdog()
+            self._stop_stall()
             self.drive_safe("server exit")
 
 
