@@ -29,6 +29,7 @@ from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.statics.chord import ChordLaw
 from metatwin.twin.statics.pieces import PIECE_MM
 from metatwin.twin.statics.solver import StaticResult, TangentCache, build_reduced, solve_static
+from metatwin.twin.statics.stiffness import beam_factors, scale_corot, scale_superelements
 
 if TYPE_CHECKING:
     from metatwin.twin.dynamics import Damping, Response
@@ -42,9 +43,11 @@ LOAD_PATHS = ("warm", "rest")
 class Mechanics(Protocol):
     """A mechanics model of the sample's rods.
 
-    ``build`` assembles the model of ``sample`` in ``field_spec`` with the beams in ``cut`` open
-    and ``point_masses`` ((beam name, arc fraction, mg)) hung on it, by the settings ``sim``; the
-    result has ``node_dof`` ((K, 3) global dofs of the nodes' translations, mm) and ``n_dof``.
+    ``build`` assembles the model of ``sample`` in ``field_spec`` with the beams in ``cut`` open,
+    ``point_masses`` ((beam name, arc fraction, mg)) hung on it and the beams of ``stiffness``
+    ((beam name, factor)) that factor times as stiff (:mod:`metatwin.twin.statics.stiffness`), by
+    the settings ``sim``; the result has ``node_dof`` ((K, 3) global dofs of the nodes'
+    translations, mm) and ``n_dof``.
     ``settle`` is its static equilibrium under ``beam_current_ma`` (mA, ``sample.beams`` order),
     followed quasi-statically from the equilibrium ``q0`` (from flat when None), converged to
     ``tol_mm``; ``cache`` keeps the last factorised tangent between calls. ``step_response`` is
@@ -54,7 +57,8 @@ class Mechanics(Protocol):
     name: str
 
     def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
-              point_masses: tuple[tuple[str, float, float], ...]) -> Any: ...
+              point_masses: tuple[tuple[str, float, float], ...],
+              stiffness: tuple[tuple[str, float], ...] = ()) -> Any: ...
 
     def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
                cache: TangentCache | None) -> StaticResult: ...
@@ -153,12 +157,15 @@ class Corotational:
     name: str
 
     def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
-              point_masses: tuple[tuple[str, float, float], ...]) -> Any:
+              point_masses: tuple[tuple[str, float, float], ...],
+              stiffness: tuple[tuple[str, float], ...] = ()) -> Any:
         from metatwin.twin.statics import corot_solver
 
-        return corot_solver.build_corot(sample, field_spec, cut=cut, point_masses=point_masses,
-                                        node_joint=sim.node_joint, ds_mm=sim.ds_mm, piece_mm=sim.piece_mm,
-                                        gravity=sim.gravity)
+        factors = beam_factors(sample, stiffness)
+        model = corot_solver.build_corot(sample, field_spec, cut=cut, point_masses=point_masses,
+                                         node_joint=sim.node_joint, ds_mm=sim.ds_mm, piece_mm=sim.piece_mm,
+                                         gravity=sim.gravity)
+        return scale_corot(model, factors)
 
     def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
                cache: TangentCache | None) -> StaticResult:
@@ -202,9 +209,12 @@ class Superelement:
     name: str
 
     def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
-              point_masses: tuple[tuple[str, float, float], ...]) -> Any:
-        return build_reduced(sample, field_spec, cut=cut, point_masses=point_masses, node_joint=sim.node_joint,
-                             ds_mm=sim.ds_mm, gravity=sim.gravity, chord_law=sim.chord_law())
+              point_masses: tuple[tuple[str, float, float], ...],
+              stiffness: tuple[tuple[str, float], ...] = ()) -> Any:
+        factors = beam_factors(sample, stiffness)
+        red = build_reduced(sample, field_spec, cut=cut, point_masses=point_masses, node_joint=sim.node_joint,
+                            ds_mm=sim.ds_mm, gravity=sim.gravity, chord_law=sim.chord_law())
+        return scale_superelements(red, factors)
 
     def settle(self, model: Any, beam_current_ma: F64, q0: F64 | None, *, tol_mm: float,
                cache: TangentCache | None) -> StaticResult:
