@@ -134,8 +134,14 @@ def identify_lsq(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, 
     n = n_probes or 3 * p
     if n < p + 1:
         raise ConfigError(f"model.n_probes must be at least P + 1 = {p + 1}, got {n}")
-    probes = [rng.uniform(feasible.lower_v, feasible.upper_v, p) for _ in range(n)]
-    return _regress(plant, feasible, sample_name, probes, "lsq")
+    return _regress(plant, feasible, sample_name, lsq_probes(feasible, rng, n), "lsq")
+
+
+def lsq_probes(feasible: FeasibleSet, rng: np.random.Generator, n: int) -> list[NDArray[np.float64]]:
+    """``n`` random drives (P,) uniform in the voltage box (the plant projects each onto the
+    current limit): the ``lsq`` identification's probes, and a parameter fit's
+    (:mod:`metatwin.control.identify`)."""
+    return [rng.uniform(feasible.lower_v, feasible.upper_v, feasible.n_ports) for _ in range(n)]
 
 
 def identify_sweep(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, *,
@@ -144,6 +150,12 @@ def identify_sweep(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str
     evenly spaced up to the upper bound (or the level at which a beam reaches the current limit,
     if lower), every other port at the lower bound, plus the all-lower state; the paper's Fig. 1c
     characterisation."""
+    return _regress(plant, feasible, sample_name, sweep_probes(feasible, sweep_points), "sweep")
+
+
+def sweep_probes(feasible: FeasibleSet, sweep_points: int = 4) -> list[NDArray[np.float64]]:
+    """The ``sweep`` identification's drives (P,): the all-lower state, then each port alone at
+    ``sweep_points`` levels up to the upper bound or the current limit."""
     if sweep_points < 1:
         raise ConfigError(f"model.sweep_points must be >= 1, got {sweep_points!r}")
     rest = np.full(feasible.n_ports, feasible.lower_v)
@@ -155,7 +167,7 @@ def identify_sweep(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str
             v = rest.copy()
             v[j] = level
             probes.append(v)
-    return _regress(plant, feasible, sample_name, probes, "sweep")
+    return probes
 
 
 def _regress(plant: MeasuredPlant, feasible: FeasibleSet, sample_name: str, probes: list[NDArray[np.float64]],

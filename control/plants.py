@@ -47,25 +47,34 @@ def _camera(scn: Scenario, sample: Sample) -> Any:
     return camera_for(sample, {f"camera.{k}": str(v) for k, v in scn.camera})
 
 
-def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
-    """The twin of the scenario's sample (its materials included), with (plant) or without
-    (reference) its perturbation."""
+def twin_parts(scn: Scenario, *, perturbed: bool) -> tuple[Sample, Any, Any, SimSpec]:
+    """The scenario's twin as values: sample (its materials included), field (with the pose when
+    ``perturbed``), perturbation (mass, cut, stiffness factors when ``perturbed``) and model
+    settings; :func:`open_twin_for` opens it, and a parameter fit moves it."""
     try:
         from metatwin.twin.actuation.field import FieldSpec
-        from metatwin.twin.backend import open_twin
         from metatwin.twin.perturb import Perturbation
     except ImportError as exc:
         raise ConfigError(f"backend 'twin' is not available ({exc})") from None
-    sample = scn.sample_spec()
     f = scn.field
     pose = (f.dx_mm, f.dy_mm, f.dtheta_deg) if perturbed else (0.0, 0.0, 0.0)
     field = FieldSpec(tesla=f.tesla, angle_deg=f.angle_deg, model=f.model,
                       dx_mm=pose[0], dy_mm=pose[1], dtheta_deg=pose[2])
     p = scn.perturbation
-    pert = Perturbation(mass_mg=p.mass_mg, mass_beam=p.mass_beam, mass_at=p.mass_at, cut=p.cut) \
-        if perturbed else Perturbation()
-    return open_twin(sample, field=field, perturbation=pert, camera=_camera(scn, sample), seed=scn.seed,
-                     sim=_sim(scn))
+    pert = Perturbation(mass_mg=p.mass_mg, mass_beam=p.mass_beam, mass_at=p.mass_at, cut=p.cut,
+                        stiffness=p.stiffness) if perturbed else Perturbation()
+    return scn.sample_spec(), field, pert, _sim(scn)
+
+
+def open_twin_for(scn: Scenario, *, perturbed: bool) -> Backend:
+    """The twin of the scenario's sample (its materials included), with (plant) or without
+    (reference) its perturbation."""
+    sample, field, pert, sim = twin_parts(scn, perturbed=perturbed)
+    try:
+        from metatwin.twin.backend import open_twin
+    except ImportError as exc:
+        raise ConfigError(f"backend 'twin' is not available ({exc})") from None
+    return open_twin(sample, field=field, perturbation=pert, camera=_camera(scn, sample), seed=scn.seed, sim=sim)
 
 
 def _sim(scn: Scenario) -> SimSpec:

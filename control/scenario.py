@@ -10,7 +10,9 @@ line naming the file, the key, the bad value and what is allowed. The layout::
     seed = 0
     controllers = ["model", "experiment", "hybrid", "broyden"]
     [field]        tesla, angle_deg, model ("uniform" | "magnet"), dx_mm, dy_mm, dtheta_deg
-    [perturbation] mass_mg, mass_beam, mass_at, cut = ["row1.2"]   (the plant only)
+    params = "twin_params.toml"      # a fitted twin (metatwin identify): its keys over these tables
+    [perturbation] mass_mg, mass_beam, mass_at, cut = ["row1.2"], stiffness = {"row1.2" = 0.6}
+                   (the plant only)
     [target]       shape, amplitude (fraction of L) | file (node displacements, .json/.csv)
     [model]        method ("lsq" | "sweep" | "central"), n_probes, sweep_points, step_v,
                    source ("truth" | "vision"), file
@@ -49,6 +51,7 @@ from metatwin.core.errors import ConfigError
 from metatwin.core.overrides import apply_overrides
 from metatwin.core.samples import PRESETS, Sample, get_sample
 from metatwin.twin.mechanics import SimSpec
+from metatwin.twin.statics.stiffness import parse_stiffness
 
 CONTROLLERS = ("model", "experiment", "hybrid", "broyden")
 
@@ -60,6 +63,7 @@ class TopConfig:
     sample: str = choice("4x4", tuple(PRESETS))
     seed: int = number(0, 0)
     controllers: tuple[str, ...] = CONTROLLERS
+    params: str = ""
 
 
 @dataclass(frozen=True)
@@ -80,13 +84,16 @@ class PerturbationConfig:
     length), and beams cut open (names ``row<r>.<k>`` / ``col<c>.<k>``). ``after_reference``: the
     mass or cut comes after the flat reference frame and the 0 V zero were taken on the intact
     sample, as in the paper, so its sag counts in every measurement (twin and HIL; on the rig the
-    reference is what the device shows when the run starts)."""
+    reference is what the device shows when the run starts). ``stiffness``: beams of another
+    stiffness, ``BEAM:FACTOR`` entries (a TOML table ``{"row1.2" = 0.6}`` or a list
+    ``["row1.2:0.6"]``; ``--set perturbation.stiffness=row1.2:0.6``): a damaged segment."""
 
     mass_mg: float = number(0.0, 0.0, 1000.0)
     mass_beam: str = ""
     mass_at: float = number(0.5, 0.0, 1.0)
     cut: tuple[str, ...] = ()
     after_reference: bool = True
+    stiffness: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -146,6 +153,7 @@ class Scenario:
     sequence: Sequence | None = None
     material: tuple[tuple[str, Any], ...] = ()
     tracking: Tracking | None = None
+    params: str = ""
 
     def sample_spec(self) -> Sample:
         """The scenario's sample: its preset with the ``[pi]``, ``[au]`` and ``[serpentine]`` keys."""
@@ -170,7 +178,7 @@ class Scenario:
     def perturbed(self) -> bool:
         p = self.perturbation
         f = self.field
-        return bool(p.mass_mg > 0 or p.cut or f.dx_mm or f.dy_mm or f.dtheta_deg)
+        return bool(p.mass_mg > 0 or p.cut or p.stiffness or f.dx_mm or f.dy_mm or f.dtheta_deg)
 
 
 SECTIONS: dict[str, type] = {
@@ -201,10 +209,20 @@ def load_scenario(path: str | Path, overrides: dict[str, str] | None = None) -> 
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{src}: not valid TOML ({exc})") from None
     source = str(src)
+    given = (overrides or {}).get("params")
+    if given is not None or (src.suffix != ".json" and isinstance(raw.get("params"), str) and raw["params"]):
+        from metatwin.control.identify.paramfile import merge_params
+
+        ppath = Path(given) if given is not None else Path(raw["params"])
+        if given is None and not ppath.is_absolute():
+            ppath = src.parent / ppath
+        merge_params(raw, ppath)  # the fitted twin's keys over the file's own (--set over both)
+        raw["params"] = str(ppath)
     if overrides:
         source = f"{src} (with --set)"
         for key, text in overrides.items():
-            set_dotted(raw, key, literal(text), source)
+            if key != "params":
+                set_dotted(raw, key, literal(text), source)
     return build_scenario(raw, source, src)
 
 
@@ -233,6 +251,8 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     for c in top.controllers:
         if c not in CONTROLLERS:
             raise ConfigError(f"{source}: key 'controllers' got '{c}'; allowed: {', '.join(CONTROLLERS)}")
+    if isinstance(raw.get("perturbation"), dict) and isinstance(raw["perturbation"].get("stiffness"), dict):
+        raw["perturbation"]["stiffness"] = stiffness_entries(raw["perturbation"]["stiffness"], source)
     sec: dict[str, Any] = {name: parse_section(cls, raw.get(name, {}), source, name) for name, cls in SECTIONS.items()}
     passthrough = {}
     for name in PASS_THROUGH:
@@ -250,7 +270,8 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     beams = {b.name for b in sample.beams}
     pert: PerturbationConfig = sec["perturbation"]
     for key, names in (("perturbation.mass_beam", (pert.mass_beam,) if pert.mass_beam else ()),
-                       ("perturbation.cut", pert.cut)):
+                       ("perturbation.cut", pert.cut),
+                       ("perturbation.stiffness", tuple(n for n, _ in parse_stiffness(pert.stiffness, source)))):
         for n in names:
             if n not in beams:
                 raise ConfigError(
@@ -280,6 +301,7 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
         str(path), top.name or path.stem, top.description, top.sample, top.seed, top.controllers,
         sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
         passthrough["camera"], passthrough["hil"], passthrough["sim"], sequence, tuple(material), tracking,
+        top.params,
     )
 
 
@@ -287,3 +309,14 @@ def sim_settings(sim: tuple[tuple[str, Any], ...], source: str) -> SimSpec:
     """The twin's :class:`~metatwin.twin.mechanics.SimSpec` from a scenario's ``[sim]`` table;
     an unknown key, model or value is a one-line :class:`ConfigError` naming ``source``."""
     return apply_overrides(SimSpec(), {k: str(v) for k, v in sim}, source=source)
+
+
+def stiffness_entries(table: dict[str, Any], source: str) -> list[str]:
+    """A TOML table ``{"row1.2" = 0.6}`` of ``perturbation.stiffness`` -> ``["row1.2:0.6"]``."""
+    out = []
+    for beam, factor in table.items():
+        if isinstance(factor, bool) or not isinstance(factor, int | float):
+            raise ConfigError(f"{source}: key 'perturbation.stiffness.{beam}' got {factor!r}; allowed: a factor in "
+                              "(0, 100]")
+        out.append(f"{beam}:{float(factor)!r}")
+    return out
