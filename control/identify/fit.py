@@ -1,0 +1,236 @@
+"""The fit: nonlinear least squares of the twin's node heights on the measured ones, with the twin
+in the loop, and its report.
+
+``scipy.optimize.least_squares`` (trust-region reflective, inside the keys' bounds, steps scaled
+by the keys' resolutions) moves the fit units ``u`` (``ln p`` for log keys) to minimise
+``sum ((s h_i(u) - y_i) / noise)^2`` over the fitted drives' valid nodes: ``h`` the twin's heights
+(:class:`~metatwin.control.identify.predict.TwinChain`, the drives settled in the device's order),
+``s`` the stereo scale (1 unless ``measurement.scale`` is fitted), ``y`` the measured heights. The
+Jacobian is the twin's own sensitivities where it has them and finite differences elsewhere.
+
+**Gauge.** Young's modulus multiplies every beam's stiffness, so with ``pi.young_gpa`` and every
+beam's factor fitted only the products ``E s_b`` enter the shapes (exactly, but for the stubs of cut
+beams): the fit then puts the beams' median factor to 1 (the sample's typical beam is intact, a
+damaged one is the exception) and ``E`` takes the common factor; the median beam is the
+reference, reported under ``gauge``, and the intervals are those of that gauge.
+
+Afterwards (:func:`fit_twin`): the identifiability analysis (:mod:`metatwin.control.identify.analysis`),
+and the prediction of the held-out drives by the fitted twin and by the twin the fit started from
+(the nominal, or an earlier fit), as max |error| in fractions of L.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+
+from metatwin.control.identify.analysis import analyse
+from metatwin.control.identify.data import Drives
+from metatwin.control.identify.fanout import Mapper
+from metatwin.control.identify.keys import STIFFNESS_PREFIX, FitKey, TwinSetup, nominal_value, with_values
+from metatwin.control.identify.predict import TwinChain
+from metatwin.core.errors import ConfigError
+
+__all__ = ["FitResult", "fit_twin"]
+
+F64 = NDArray[np.float64]
+
+
+#: a fit whose RMS residual falls below this fraction of the noise floor has nothing left to fit
+#: (a twin measured by its truth): it stops there
+EXACT_FRACTION = 1e-4
+
+
+class _Exact(Exception):
+    """The residual is at the round-off floor of the twin's settles."""
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """``report`` (the JSON of ``metatwin identify --json``), ``setup`` the fitted twin and
+    ``values`` every fitted key's value (identified or not: the point the fit ended at, which
+    meets every fixed combination)."""
+
+    report: dict[str, Any]
+    setup: TwinSetup
+    values: dict[str, float]
+    identified: tuple[str, ...]
+
+
+def _gauge_keys(keys: Sequence[FitKey], setup: TwinSetup) -> list[int]:
+    """Indices of the stiffness keys when Young's modulus and every intact beam's factor are fitted."""
+    names = {k.key for k in keys}
+    beams = [b.name for b in setup.sample.beams if b.name not in setup.perturbation.cut]
+    if "pi.young_gpa" not in names or not all(f"{STIFFNESS_PREFIX}{b}" in names for b in beams):
+        return []
+    return [j for j, k in enumerate(keys) if k.kind == "stiffness"]
+
+
+def _errors(pred: F64, drives: Drives, rows: NDArray[np.bool_], length_mm: float) -> tuple[float, float]:
+    """Max |e| and RMS e (fractions of L) over the valid nodes of ``rows``."""
+    ok = drives.valid[rows]
+    e = (pred - drives.dz_mm[rows])[ok] / length_mm
+    if e.size == 0:
+        return math.nan, math.nan
+    return float(np.max(np.abs(e))), float(np.sqrt(np.mean(e**2)))
+
+
+def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_mm: float = 0.01,
+             max_evaluations: int = 30, mapper: Mapper | None = None, progress: TextIO | None = sys.stderr,
+             truth: dict[str, float] | None = None) -> FitResult:
+    """Fit ``keys`` of the twin ``start`` to ``drives`` (see the module doc)."""
+    if not noise_mm > 0:
+        raise ConfigError(f"--noise-mm must be > 0, got {noise_mm!r}")
+    if max_evaluations < 1:
+        raise ConfigError(f"--max-evaluations must be >= 1, got {max_evaluations}")
+    t0 = time.perf_counter()
+    keys = list(keys)
+    chain = TwinChain(start, drives, mapper)
+    n_fit, n_all = drives.n_fit, drives.n_drives
+    fit_rows = ~drives.heldout
+    held_rows = drives.heldout
+    y = drives.dz_mm[:n_fit]
+    ok = drives.valid[:n_fit]
+    if ok.sum() <= len(keys):
+        raise ConfigError(f"--fit: {len(keys)} parameters from {int(ok.sum())} measured heights; measure more drives "
+                          "(--probes) or fit fewer parameters")
+    length = start.sample.length_mm
+    lo = np.array([k.to_fit(k.lower) for k in keys])
+    hi = np.array([k.to_fit(k.upper) for k in keys])
+    u0 = np.array([k.to_fit(nominal_value(start, k)) for k in keys])
+    u0 = np.clip(u0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
+    res = np.array([k.resolution for k in keys])
+    scale_j = next((j for j, k in enumerate(keys) if k.kind == "measurement"), None)
+
+    def setup_at(u: F64) -> TwinSetup:
+        return with_values(start, {k.key: k.from_fit(float(x)) for k, x in zip(keys, u, strict=True)})
+
+    # the twin the fit starts from, on every drive (the held-out ones' nominal prediction)
+    first = chain.predict(setup_at(u0), n_all) * start.scale
+    nominal_held = _errors(first[n_fit:], drives, held_rows, length) if held_rows.any() else (math.nan, math.nan)
+    nominal_fit = _errors(first[:n_fit], drives, fit_rows, length)
+    state: dict[str, Any] = {"u": None, "pred": first[:n_fit], "n": 0}  # (the chain's last prediction: all drives)
+
+    def heights(u: F64) -> F64:
+        if state["u"] is None or not np.array_equal(u, state["u"]):
+            state["pred"] = chain.predict(setup_at(u), n_fit)
+            state["u"] = u.copy()
+        scale = setup_at(u).scale
+        return np.asarray(state["pred"] * scale)
+
+    def residual(u: F64) -> F64:
+        r = ((heights(u) - y) / noise_mm)[ok]
+        state["n"] += 1
+        rms = float(np.sqrt(np.mean((r * noise_mm) ** 2)))
+        if progress is not None:
+            print(f"[identify] evaluation {state['n']}: RMS residual {1e3 * rms:.3g} um "
+                  f"({time.perf_counter() - t0:.1f} s)", file=progress, flush=True)
+        if rms < EXACT_FRACTION * noise_mm:
+            state["exact"] = u.copy()
+            raise _Exact
+        return r
+
+    def jacobian(u: F64) -> F64:
+        h = heights(u)
+        jac = chain.jacobian(keys) * setup_at(u).scale
+        if scale_j is not None:
+            jac[:, :, scale_j] = h
+        return np.asarray(jac[ok] / noise_mm)
+
+    try:
+        sol = least_squares(residual, u0, jac=jacobian, bounds=(lo, hi), x_scale=res, method="trf",
+                            ftol=1e-10, xtol=1e-8, gtol=1e-10, max_nfev=max_evaluations)
+        u = np.asarray(sol.x, dtype=float)
+        status = {"status": int(sol.status), "message": str(sol.message), "nfev": int(sol.nfev),
+                  "njev": int(sol.njev or 0)}
+    except _Exact:
+        u = state["exact"]
+        status = {"status": 5, "message": f"residual below {EXACT_FRACTION:g} of the noise floor",
+                  "nfev": state["n"], "njev": state["n"] - 1}
+    values = {k.key: k.from_fit(float(x)) for k, x in zip(keys, u, strict=True)}
+
+    # the gauge of E and the beams' factors
+    gauge: dict[str, Any] = {}
+    gk = _gauge_keys(keys, start)
+    analysed = list(range(len(keys)))
+    if gk:
+        logs = np.array([u[j] for j in gk])
+        ref = gk[int(np.argmin(np.abs(logs - np.median(logs))))]
+        shift = u[ref]
+        young = next(j for j, k in enumerate(keys) if k.key == "pi.young_gpa")
+        for j in gk:
+            u[j] -= shift
+        u[young] += shift
+        values = {k.key: k.from_fit(float(x)) for k, x in zip(keys, u, strict=True)}
+        gauge = {"reference": keys[ref].key, "value": 1.0,
+                 "why": "pi.young_gpa and every beam's factor fitted: only their products enter the shapes; "
+                        "the beams' median factor is 1"}
+        analysed = [j for j in analysed if j != ref]
+    fitted = setup_at(u)
+    pred = chain.predict(fitted, n_fit) * fitted.scale
+    r_mm = (pred - y)[ok]
+    jac = chain.jacobian(keys) * fitted.scale
+    if scale_j is not None:
+        jac[:, :, scale_j] = pred
+    a_keys = [keys[j] for j in analysed]
+    ana = analyse(jac[ok][:, analysed], r_mm, a_keys, u[analysed], noise_mm)
+    rms = float(np.sqrt(np.mean(r_mm**2)))
+    full = chain.predict(fitted, n_all) * fitted.scale
+    held = _errors(full[n_fit:], drives, held_rows, length) if held_rows.any() else (math.nan, math.nan)
+
+    params: dict[str, Any] = {}
+    for key, ci_u, ident, uj in zip(a_keys, ana.ci95, ana.identified, u[analysed], strict=True):
+        if not ident:
+            continue
+        v = key.from_fit(float(uj))
+        lo_v, hi_v = key.from_fit(float(uj - ci_u)), key.from_fit(float(uj + ci_u))
+        params[key.key] = {"value": v, "ci95": float(v * ci_u if key.scale == "log" else ci_u),
+                           "interval": [lo_v, hi_v], "unit": key.unit,
+                           "start": key.from_fit(float(u0[keys.index(key)]))}
+    combos = {c.expression: {"value": c.value, "ci95": c.ci95, "exponents": c.exponents,
+                             "ci95_is": "relative" if c.monomial else "absolute"} for c in ana.combinations}
+    unidentified = {}
+    for key, ci_u, ident, uj in zip(a_keys, ana.ci95, ana.identified, u[analysed], strict=True):
+        if not ident:
+            v = key.from_fit(float(uj))
+            unidentified[key.key] = {"value": v, "unit": key.unit, "resolution": key.resolution,
+                                     "ci95": float(v * ci_u if key.scale == "log" else ci_u)}
+    notes = _notes(start, keys)
+    report: dict[str, Any] = {
+        "sample": start.sample.name, "model": start.sim.model, "source": drives.source,
+        "fit": [k.key for k in keys], "params": params, "combinations": combos,
+        "unidentified": unidentified, "free": list(ana.free), "gauge": gauge,
+        "fitted": values,
+        "residual_rms_mm": rms, "sigma_mm": ana.sigma_mm, "noise_mm": noise_mm,
+        "n_drives": n_fit, "n_heldout": int(held_rows.sum()), "n_residuals": int(ok.sum()),
+        "heldout_max_abs_error": held[0], "heldout_rms_error": held[1],
+        "nominal_heldout_max_abs_error": nominal_held[0], "nominal_heldout_rms_error": nominal_held[1],
+        "nominal_fit_max_abs_error": nominal_fit[0],
+        "evaluations": state["n"], "optimizer": status,
+        "settles": chain.settles, "builds": chain.twin.builds, "wall_s": time.perf_counter() - t0,
+        "notes": notes,
+    }
+    if truth:
+        report["truth"] = dict(truth)
+    ident_keys = tuple(params)
+    return FitResult(report, fitted, values, ident_keys)
+
+
+def _notes(start: TwinSetup, keys: Sequence[FitKey]) -> list[str]:
+    out = []
+    names = {k.key for k in keys}
+    if start.field.model == "uniform" and names & {"field.dx_mm", "field.dy_mm"}:
+        out.append("field.model = uniform: the field is the same everywhere, so dx and dy change nothing "
+                   "(--set field.model=magnet makes the pose matter)")
+    if start.field.model == "uniform" and {"field.dtheta_deg", "field.angle_deg"} <= names:
+        out.append("field.model = uniform: only angle_deg - dtheta_deg enters the field")
+    return out
+
