@@ -202,6 +202,10 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
                  recording_name=f"{scn.name} on {backend}", layout=layout)
     summary: dict[str, Any] = {"scenario": scn.name, "backend": backend, "sample": sample.name,
                                "target": target_summary(target, sample.length_mm), "controllers": []}
+    if scn.params:  # the fitted twin's parameter file: its path, content and hash
+        from metatwin.control.identify.paramfile import params_record
+
+        summary["params"] = params_record(scn.params)
     pool = None
     try:
         with _Borrowed(plant) if plant is not None else open_plant(scn, backend, rig_address) as plant_backend:

@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     run.add_argument("--json", action="store_true", help="print the JSON summary instead of the table")
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scenario key, e.g. --set target.shape=saddle (repeatable)")
+    run.add_argument("--params", default=None, metavar="FILE",
+                     help="a fitted twin's parameter file (metatwin identify): its keys over the scenario's")
     run.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     run.add_argument("--video", default=None, metavar="FILE.mp4",
                      help="a sequence's side-by-side clip: rendered twin | target | error map")
@@ -74,6 +76,8 @@ def _run(args: argparse.Namespace) -> int:
     for key, value in (("hil.rig_key", args.rig_key), ("hil.rig_ca", args.rig_ca)):
         if value is not None:
             sets[key] = json.dumps(value)  # a TOML string, whatever the path looks like
+    if args.params is not None:
+        sets["params"] = args.params
     scn = load_scenario(args.scenario, sets)
     out = run_scenario(scn, backend=args.backend, rig_address=args.rig,
                        out_dir=Path(args.out) if args.out else None,

@@ -40,6 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sample", default="4x4")
     p.add_argument("--out", required=True)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--params", default=None, metavar="FILE", help="a fitted twin's parameter file (metatwin identify)")
     p.set_defaults(func=_export)
 
 
@@ -48,6 +49,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--volts", default=None, help="comma-separated port volts in port order (default all 0)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override e.g. field.tesla=0.2, pi.young_gpa=3, pi.thickness_um=8")
+    p.add_argument("--params", default=None, metavar="FILE",
+                   help="a fitted twin's parameter file (metatwin identify); --set goes over it")
     p.add_argument("--json", action="store_true")
 
 
@@ -67,10 +70,21 @@ def parse_volts(text: str | None, n_ports: int) -> np.ndarray:
 
 
 def _config(args: argparse.Namespace) -> Any:
-    from metatwin.core.overrides import parse_assignments
     from metatwin.twin.config import twin_config
 
-    return twin_config(args.sample, parse_assignments(args.set))
+    return twin_config(args.sample, overrides_of(args))
+
+
+def overrides_of(args: argparse.Namespace) -> dict[str, str]:
+    """A twin command's ``--params`` file (its keys as overrides) with its ``--set`` over it."""
+    from metatwin.core.overrides import parse_assignments
+
+    base: dict[str, str] = {}
+    if getattr(args, "params", None):
+        from metatwin.control.identify.paramfile import params_overrides
+
+        base = params_overrides(args.params)
+    return {**base, **parse_assignments(args.set)}
 
 
 def _emit(args: argparse.Namespace, out: dict[str, Any], lines: list[str]) -> None:
@@ -115,6 +129,8 @@ def _settle(args: argparse.Namespace) -> int:
         "wall_s": stats.wall_s,
         "build_s": build_s,
     }
+    if args.params:
+        out["params"] = str(args.params)
     lines = [f"{n}  {z:+.4f} mm" for n, z in zip(cfg.sample.node_names, dz, strict=True)]
     how = {"path": "", "snap": ", snapped through a limit point", "descent": ", by the step's overdamped relaxation",
            "dynamics": ", by the damped dynamics of the step"}.get(stats.settled_by, "")
@@ -147,6 +163,8 @@ def _response(args: argparse.Namespace) -> int:
         "final_dz_mm": r.final_dz_mm.tolist(), "t_ms": r.t_ms.tolist(),
         "node_dz_mm": r.node_dz_mm.round(6).tolist(), "wall_s": time.perf_counter() - t0,
     }
+    if args.params:
+        out["params"] = str(args.params)
     lines = [f"{sim.model} model: first mode {r.f1_hz:.1f} Hz, damping ratio {damping.zeta}",
              f"90% rise {r.rise90_ms:.1f} ms, within 5% after {r.settle5_ms:.1f} ms"]
     if not math.isfinite(r.settle5_ms):
@@ -224,12 +242,11 @@ def _textures_to_files(spec: Any, out: Path) -> None:
 def _export(args: argparse.Namespace) -> int:
     import mujoco
 
-    from metatwin.core.overrides import parse_assignments
     from metatwin.twin.config import twin_config
     from metatwin.twin.models.device import build_device
     from metatwin.twin.models.scene import add_scene
 
-    cfg: Any = twin_config(args.sample, parse_assignments(args.set))
+    cfg: Any = twin_config(args.sample, overrides_of(args))
     spec, layout = build_device(cfg.sample, cfg.sim.render_ds_mm, cfg.perturbation.cut)
     add_scene(spec, cfg.sample, cfg.camera, layout.node_bodies)
     out = Path(args.out)
