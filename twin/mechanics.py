@@ -211,6 +211,11 @@ class Superelement:
     def build(self, sample: Sample, field_spec: FieldSpec, sim: SimSpec, cut: tuple[str, ...],
               point_masses: tuple[tuple[str, float, float], ...],
               stiffness: tuple[tuple[str, float], ...] = ()) -> Any:
+        from metatwin.twin.statics.patches import patch_point_masses
+
+        # node patches: their mass at the patch edges and their bonded crossing; the arms stay
+        # flexible (a half-segment cannot hold a rigid end piece), see docs/optics.md
+        point_masses = point_masses + patch_point_masses(sample)
         factors = beam_factors(sample, stiffness)
         red = build_reduced(sample, field_spec, cut=cut, point_masses=point_masses, node_joint=sim.node_joint,
                             ds_mm=sim.ds_mm, gravity=sim.gravity, chord_law=sim.chord_law())

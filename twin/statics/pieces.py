@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from metatwin.core.samples import Sample
 from metatwin.twin.actuation.field import FieldSpec, field_at
 from metatwin.twin.actuation.lorentz import MA_MM_T_TO_MN, edge_forces_mn, vertex_forces_mn
+from metatwin.twin.statics.patches import patch_cuts, patch_section, patch_vertex_masses_mg
 from metatwin.twin.statics.superelement import (
     GRAVITY_MM_MS2,
     Condensed,
@@ -148,7 +149,8 @@ def build_pieces(
             if beam == bi:
                 j = int(np.argmin(np.abs(cum - frac * cum[-1])))
                 extra[min(max(j, 1), len(pts) - 2)] += mass
-        cuts = split_indices(len(pts) - 1, float(cum[-1]), piece_mm)
+        extra += patch_vertex_masses_mg(sample, bi, cum)  # rigid node patches, if any
+        cuts, rigid = patch_cuts(sample, bi, cum, piece_mm)  # a patch arm is a rigid piece of its own
         for p, (i0, i1) in enumerate(itertools.pairwise(cuts)):
             pp = pts[i0 : i1 + 1]
             f_ma = vertex_forces_mn(edge_forces_mn(pp, 1.0, b_edge[i0:i1]))
@@ -169,7 +171,8 @@ def build_pieces(
             if gravity:
                 f_c[:, 2] = -vm * GRAVITY_MM_MS2
             b_ma = MA_MM_T_TO_MN * (seg[:, None] * b_edge[i0:i1]).sum(axis=0) / seg.sum()
-            pieces.append(condense_piece(condensed_chain(sec, pp), pp, f_ma, f_c, b_ma, bi, int(i0)))
+            cond = condensed_chain(patch_section(sec) if rigid[p] else sec, pp)
+            pieces.append(condense_piece(cond, pp, f_ma, f_c, b_ma, bi, int(i0)))
     return _stack(tuple(pieces), tuple(seg_pts), np.array(end_mass).reshape(-1, 2))
 
 

@@ -93,7 +93,9 @@ def floating_runs(sample: Sample, cut: tuple[str, ...]) -> set[tuple[str, str]]:
 
 class DofNumbering:
     """Global dof numbers: 3 translations per node, rotations per node and axis ('pin') or shared
-    ('rigid'); ports are clamped (-1). ``new(n)`` hands out the next n numbers.
+    ('rigid', and at every node of a sample with node patches, which bond the crossing:
+    :mod:`metatwin.twin.statics.patches`); ports are clamped (-1). ``new(n)`` hands out the next n
+    numbers.
 
     With ``cut`` beams, a line (row or column) parted from both its ports (:func:`floating_runs`)
     hangs from its crossings only, where pins would let it spin about its own axis or swing
@@ -111,7 +113,7 @@ class DofNumbering:
             if sample.sample.column_beams and ((name, "row") in floating or (name, "col") in floating):
                 shared = self.new(3)
                 self.node_r[(name, "row")] = self.node_r[(name, "col")] = shared
-            elif node_joint == "rigid":
+            elif node_joint == "rigid" or sample.sample.patch_mm > 0:  # a rigid patch bonds the crossing
                 shared = self.new(3)
                 self.node_r[(name, "row")] = self.node_r[(name, "col")] = shared
             else:
