@@ -27,6 +27,7 @@ from metatwin.twin.actuation.field import FieldSpec
 from metatwin.twin.cameras import CameraSpec, default_camera
 from metatwin.twin.mechanics import SimSpec
 from metatwin.twin.models.device import build_device
+from metatwin.twin.models.optics_scene import add_bench, add_patches, pose_patches
 from metatwin.twin.models.scene import add_scene
 from metatwin.twin.perturb import Perturbation
 from metatwin.twin.pose import RodPoser
@@ -84,6 +85,7 @@ class TwinBackend:
         self._model: mujoco.MjModel | None = None
         self._renderer: object | None = None
         self._motion: Any = None  # a dynamics_corot.Motion while the twin runs on a clock
+        self.optics: Any = None  # a metatwin.twin.optics.TwinOptics once attach_optics is called
 
     # ----- Backend contract ---------------------------------------------------------------------
     @property
@@ -179,6 +181,8 @@ class TwinBackend:
         if self._renderer is not None:
             self._renderer.close()  # type: ignore[attr-defined]
             self._renderer = None
+        if self.optics is not None:
+            self.optics.close()
         self.reset()
 
     def __enter__(self) -> TwinBackend:
@@ -206,6 +210,30 @@ class TwinBackend:
         if not hasattr(self, "_rot_dof"):
             self._rot_dof = node_rotation_dofs(self.reduced)
         return self.node_xyz_mm(), rotation_matrices(self._displayed[self._rot_dof])
+
+    def attach_optics(self, bench: Any, camera: CameraSpec, board: Any | None = None) -> Any:
+        """Set up the optical bench around this twin (an :class:`~metatwin.core.optics.OpticalBench`,
+        the top camera's intrinsics and sensor, and the :class:`~metatwin.core.board.BoardSpec` laid
+        on the screen to calibrate it): the scene is rebuilt with the screen, the spots and the
+        camera ``top``; returns the :class:`~metatwin.twin.optics.TwinOptics` (:meth:`capture_screen`,
+        its ``trace``)."""
+        from metatwin.twin.optics import TwinOptics
+
+        if self.optics is not None:
+            self.optics.close()
+        if self._renderer is not None:
+            self._renderer.close()  # type: ignore[attr-defined]
+            self._renderer = None
+        self._model = None
+        self.optics = TwinOptics(self, bench, camera, self.seed, board)
+        return self.optics
+
+    def capture_screen(self) -> Any:
+        """The top camera's :class:`~metatwin.core.optics.ScreenFrame` of the screen now (needs
+        :meth:`attach_optics`)."""
+        if self.optics is None:
+            raise ConfigError("capture_screen: this twin has no optical bench (attach_optics)")
+        return self.optics.capture()
 
     def patch_poses(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Centres (K, 3) (mm) and rotations (K, 3, 3) of the node patches' gold faces now (a
@@ -247,6 +275,11 @@ class TwinBackend:
         if self._model is None:
             spec, layout = build_device(self.sample, self.sim.render_ds_mm, self.perturbation.cut)
             add_scene(spec, self.sample, self._camera, layout.node_bodies)
+            self._patch_bodies = add_patches(spec, self.sample) if self.sample.sample.patch_mm > 0 else []
+            if self.optics is not None:
+                o = self.optics
+                o.spot_bodies = add_bench(spec, o.bench, o.camera.fovy_deg, o.camera.image_size,
+                                          [laser.color for laser in o.bench.lasers], o.board)
             self._model = spec.compile()
             self._data = mujoco.MjData(self._model)
             self._poser = RodPoser(self._model, layout, self.reduced)
@@ -255,7 +288,9 @@ class TwinBackend:
     def _posed(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
         model, data = self.mujoco_model()
         self._poser.write(data, self._displayed, self._current)
-        mujoco.mj_kinematics(model, data)  # bodies (markers) ...
+        if self._patch_bodies:
+            pose_patches(model, data, self._patch_bodies, *self.patch_poses())
+        mujoco.mj_kinematics(model, data)  # bodies (markers, patches) ...
         mujoco.mj_comPos(model, data)
         mujoco.mj_camlight(model, data)  # ... cameras and lights ...
         mujoco.mj_flex(model, data)  # ... and the rods' rendered vertices
