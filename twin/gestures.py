@@ -16,7 +16,7 @@ flexing alone (``index``, ``middle``, ``ring``, ``little``; the neighbours follo
 real hand's do: the flexor tendons and the intermetacarpal ligaments couple them), the ``thumb``
 opposing, a ``pinch`` (thumb and index), a ``grip`` (every finger half closed) and a ``spread``
 (fingers abducted and slightly extended, which flattens the palm below its rest shape). Their
-amplitudes keep every palm marker within ~9 mm of its rest position and the fingers clear of the
+amplitudes keep every palm marker within 7.5 mm of its rest position and the fingers clear of the
 markers' lines of sight (no occlusion of the palm at these angles).
 """
 
