@@ -11,7 +11,9 @@ calibration, against a reference made of the hand at rest (``reference_frames`` 
 the zero of every palm displacement is the rest pose. Each marker is searched within
 ``track_mm`` of its last valid position along the palm normal, then over +-``dz_range_mm`` around
 the rest pose where it is lost there. A marker that is not found, found twice, hidden or
-inconsistent comes back invalid with its reason.
+inconsistent comes back invalid with its reason. A match may fall ``max_score_drop`` = 0.2 below
+the frame's median before the marker counts as partly hidden (the sample's limit is 0.1: the
+palm's markers tilt with its strips and match their flat templates a little less).
 
 **Mapping** (:class:`PalmMapping`): palm marker ``n{r}_{c}`` drives sample node ``n{r}_{c}``:
 
