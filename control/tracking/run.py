@@ -147,9 +147,13 @@ def run_tracking(scn: Scenario, plant: Backend, measure: Measure, model: LinearM
         hand.close()
     summary = summarise(results, cfg, gain, mapping.clip_mm, time.perf_counter() - t0,
                         0.0 if backend == "rig" else cfg.response_ms)
-    log.text(f"tracking: {summary['frames']} frames, max |e| {100 * summary['max_abs_error']:.2f}% L, at most "
-             f"{summary['max_iterations']} iterations a frame after the rest pose, "
-             f"{summary['mean_wall_s_per_frame']:.2f} s a frame", "tracking")
+    line = (f"tracking ({cfg.controller}): {summary['frames']} frames, max |e| "
+            f"{100 * summary['max_abs_error']:.2f}% L, RMS {100 * summary['rms_error']:.2f}% L, at most "
+            f"{summary['max_iterations']} iterations a frame after the rest pose, "
+            f"{summary['mean_wall_s_per_frame']:.2f} s and lag {summary['mean_lag_ms']:.0f} ms a frame")
+    log.text(line, "tracking")
+    if progress is not None:
+        print(f"[{line}]", file=progress, flush=True)
     return {"tracking": summary, "frames": [r.row() for r in results]}
 
 
