@@ -198,6 +198,11 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
         from metatwin.control.tracking.record import tracking_blueprint
 
         layout = tracking_blueprint()
+    if scn.optics is not None:
+        from metatwin.control.optics.log import optics_blueprint
+
+        shown = scn.optics.shown
+        layout = optics_blueprint(shown)
     log = RunLog(folder / "run.rrd", sample, shown, feasible.current_matrix_ma_per_v[: len(sample.beams)],
                  recording_name=f"{scn.name} on {backend}", layout=layout)
     summary: dict[str, Any] = {"scenario": scn.name, "backend": backend, "sample": sample.name,
@@ -260,7 +265,13 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
 
                 summary.update(run_tracking(scn, plant_backend, measure, model, feasible, sample, log, sink,
                                             progress, backend, folder, pause))
-            for name in () if scn.sequence is not None or scn.tracking is not None else scn.controllers:
+            if scn.optics is not None:
+                from metatwin.control.optics.run import run_optics
+
+                summary.update(run_optics(scn, backend, plant_backend, measure, model, feasible, sample, log,
+                                          progress, pause))
+            tasks = scn.sequence is not None or scn.tracking is not None or scn.optics is not None
+            for name in () if tasks else scn.controllers:
                 plant_backend.reset()
                 log.target(name, target)
                 log.text(f"{name}: start", name)

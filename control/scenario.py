@@ -30,6 +30,9 @@ line naming the file, the key, the bad value and what is allowed. The layout::
                    (metatwin.control.sequences.config)
     [tracking]     a moving hand's palm as the target instead of [target]: gestures, fps, controller,
                    descent, max_iterations, gain, ... (metatwin.control.tracking.config)
+    [optics]       a function instead of a shape: two lasers reflected off the node patches onto a
+                   screen, their spots overlapped while a node holds its target (the 3x3-optical
+                   sample; metatwin.control.optics.config)
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ from typing import Any
 from metatwin.control.broyden import BroydenConfig
 from metatwin.control.config import choice, literal, number, parse_section, set_dotted
 from metatwin.control.experiment import ExperimentConfig
+from metatwin.control.optics.config import OpticsConfig, parse_optics
 from metatwin.control.sequences.config import Sequence, parse_sequence
 from metatwin.control.targets import shape_names
 from metatwin.control.tracking.config import Tracking, parse_tracking
@@ -154,6 +158,7 @@ class Scenario:
     material: tuple[tuple[str, Any], ...] = ()
     tracking: Tracking | None = None
     params: str = ""
+    optics: OpticsConfig | None = None
 
     def sample_spec(self) -> Sample:
         """The scenario's sample: its preset with the ``[pi]``, ``[au]`` and ``[serpentine]`` keys."""
@@ -161,13 +166,14 @@ class Scenario:
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved scenario (every default filled in), JSON-ready."""
-        seq, trk = self.sequence, self.tracking
-        out = dataclasses.asdict(dataclasses.replace(self, sequence=None, tracking=None))
+        seq, trk, opt = self.sequence, self.tracking, self.optics
+        out = dataclasses.asdict(dataclasses.replace(self, sequence=None, tracking=None, optics=None))
         out["camera"] = dict(self.camera)
         out["hil"] = dict(self.hil)
         out["sim"] = dict(self.sim)
         out["sequence"] = None if seq is None else seq.to_dict()
         out["tracking"] = None if trk is None else trk.to_dict()
+        out["optics"] = None if opt is None else opt.to_dict()
         del out["material"]
         for key, value in self.material:
             section, _, leaf = key.partition(".")
@@ -243,7 +249,7 @@ def _resolved_tables(text: str, src: Path) -> dict[str, Any]:
 def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     """Check the parsed tables ``raw`` (see :func:`load_scenario`)."""
     top_keys = {f.name for f in dataclasses.fields(TopConfig)}
-    known = top_keys | set(SECTIONS) | set(PASS_THROUGH) | set(MATERIAL) | {"sequence", "tracking"}
+    known = top_keys | set(SECTIONS) | set(PASS_THROUGH) | set(MATERIAL) | {"sequence", "tracking", "optics"}
     for key in raw:
         if key not in known:
             raise ConfigError(f"{source}: unknown key '{key}'; allowed keys are: {', '.join(sorted(known))}")
@@ -297,11 +303,19 @@ def build_scenario(raw: dict[str, Any], source: str, path: Path) -> Scenario:
     tracking = parse_tracking(raw["tracking"], source, path) if "tracking" in raw else None
     if tracking is not None and sequence is not None:
         raise ConfigError(f"{source}: keys 'sequence' and 'tracking' are both set; allowed: one of them")
+    optics = None
+    if "optics" in raw:
+        if sequence is not None or tracking is not None:
+            raise ConfigError(f"{source}: key 'optics' is set with a sequence or tracking; allowed: one of them")
+        from metatwin.twin.cameras import camera_for
+
+        stereo = camera_for(sample, {f"camera.{k}": str(v) for k, v in passthrough["camera"]})
+        optics = parse_optics(raw["optics"], source, sample, stereo)
     return Scenario(
         str(path), top.name or path.stem, top.description, top.sample, top.seed, top.controllers,
         sec["field"], pert, tgt, mdl, sec["measurement"], lim, sec["experiment"], sec["broyden"],
         passthrough["camera"], passthrough["hil"], passthrough["sim"], sequence, tuple(material), tracking,
-        top.params,
+        top.params, optics=optics,
     )
 
 

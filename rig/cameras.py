@@ -319,3 +319,67 @@ class FolderReplay:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+class MonoCamera:
+    """One camera on its own (the optics' top camera, which images the screen): ``capture()``
+    grabs and retrieves one RGB uint8 frame (H, W, 3) and its time (s, monotonic clock); a frame
+    of another size than ``size`` (width, height; None: any) is an error. A folder of images
+    (``*.png``, sorted) replays them in turn, the last one again at the end (a still screen)."""
+
+    def __init__(self, cap: VideoCaptureLike | None, *, size: tuple[int | None, int | None] | None = None,
+                 name: str = "top", images: list[Path] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._cap, self._size, self._name, self._images, self._clock = cap, size, name, images or [], clock
+        self._next = 0
+        self._closed = False
+
+    def capture(self) -> tuple[NDArray[np.uint8], float]:
+        if self._closed:
+            raise DeviceError(f"camera {self._name} is closed")
+        if self._cap is None:
+            i = min(self._next, len(self._images) - 1)
+            self._next += 1
+            return _read_rgb(self._images[i]), self._clock()
+        if not self._cap.grab():
+            raise DeviceError(f"camera {self._name}: grab failed")
+        t = self._clock()
+        ok, img = self._cap.retrieve()
+        if not ok:
+            raise DeviceError(f"camera {self._name}: retrieve failed")
+        rgb = _to_rgb(img, self._name)
+        if self._size is not None and any(want is not None and want != got for want, got in
+                                          zip(self._size, (rgb.shape[1], rgb.shape[0]), strict=True)):
+            raise DeviceError(f"camera {self._name} delivers {rgb.shape[1]}x{rgb.shape[0]} px, asked for "
+                              f"{self._size[0]}x{self._size[1]}")
+        return rgb, t
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            if self._cap is not None:
+                self._cap.release()
+
+    def __enter__(self) -> MonoCamera:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+
+def open_mono(text: str, *, width: int | None = None, height: int | None = None,
+              factory: Callable[[Any], VideoCaptureLike] = cv2.VideoCapture) -> MonoCamera:
+    """One camera from text: a device index, a video file or URL (OpenCV ``VideoCapture``), or a
+    folder of ``*.png`` images replayed in name order."""
+    if not str(text).strip():
+        raise ConfigError("camera: expected a device index, a video file, a URL or an image folder")
+    root = Path(str(text).strip())
+    if root.is_dir():
+        images = sorted(root.glob("*.png"))
+        if not images:
+            raise ConfigError(f"{root}: no *.png images to replay")
+        return MonoCamera(None, images=images, name=str(root))
+    spec = CameraSpec(_source(str(text)), width, height)
+    return MonoCamera(open_capture(spec, factory), size=_size(spec), name=repr(spec.source))

@@ -33,8 +33,8 @@ from metatwin.core.samples import Sample
 __all__ = [
     "BOARD_BODY",
     "LASER_RGB",
-    "PARKED",
     "PAPER_MM",
+    "PARKED",
     "SPOT_GROUP",
     "SPOT_LIFT_MM",
     "TOP_CAMERA",
