@@ -173,3 +173,16 @@ def test_an_existing_folder_needs_resume_and_the_same_sweep(tmp_path):
     with pytest.raises(ConfigError, match="--engine"):
         run_sweep(spec, tmp_path / "o2", engine="dask", progress=None)
     assert not (tmp_path / "o2").exists()
+
+
+def test_the_fingerprint_follows_what_the_case_computes_from(tmp_path):
+    """A case's text (name, description) or the folder it was read from does not change its
+    fingerprint, so --resume finishes it; any value the case computes from does."""
+    axis = '[[axis]]\nkey = "field.tesla"\nvalues = [0.2]\n'
+    a = build_cases(load_sweep(write(tmp_path, axis)), tmp_path)[0]
+    b = build_cases(load_sweep(write(tmp_path, '[set]\ndescription = "another text"\n' + axis, "b.toml")),
+                    tmp_path)[0]
+    c = build_cases(load_sweep(write(tmp_path, '[set]\n"target.amplitude" = 0.19\n' + axis, "c.toml")),
+                    tmp_path)[0]
+    assert a.scenario.description != b.scenario.description and a.scenario.name != b.scenario.name
+    assert a.fingerprint == b.fingerprint != c.fingerprint

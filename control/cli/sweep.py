@@ -23,7 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--address", default="", metavar="ADDR",
                    help="Ray cluster to join (e.g. 10.0.0.1:6379 or auto); default: start a local Ray")
     p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="cases at once (default: the CPU count; with --address: cases in flight)")
+                   help="cases at once (default: the CPU count; with --address: every case, "
+                        "spread over the cluster's CPUs)")
     p.add_argument("--out", default=None, metavar="DIR", help="sweep folder (default runs/sweep-<name>)")
     p.add_argument("--resume", action="store_true", help="finish the sweep in DIR: run only its missing cases")
     p.add_argument("--json", action="store_true", help="print {cases, ran, skipped, failed} as JSON")

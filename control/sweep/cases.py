@@ -37,7 +37,7 @@ NOMINAL_FROM_CASE = "../../nominal/coupling.json"
 class Case:
     """One case: its id, swept values, seed and resolved scenario (``scenario_json``: the text the
     worker loads and the case folder keeps, its ``model.file`` relative to that folder in the
-    nominal mode), and ``fingerprint`` (which changes with anything the case would compute)."""
+    nominal mode), and ``fingerprint`` (which changes with anything the case computes from)."""
 
     id: str
     index: int
@@ -151,8 +151,20 @@ def _canonical(scn: Scenario, nominal_file: Path | None) -> dict[str, Any]:
     return d
 
 
+#: resolved-scenario keys that change no number (text, and where the file was)
+UNCOMPUTED = ("path", "name", "description")
+
+
+def _computed(value: Any) -> Any:
+    """``value`` without its None entries (a key a newer metatwin adds, unset, changes nothing)."""
+    if isinstance(value, dict):
+        return {k: _computed(v) for k, v in value.items() if v is not None}
+    return value
+
+
 def _fingerprint(d: dict[str, Any]) -> str:
-    body = {k: v for k, v in d.items() if k != "path"}
+    """A hash of what the case computes from: its resolved scenario less :data:`UNCOMPUTED`."""
+    body = _computed({k: v for k, v in d.items() if k not in UNCOMPUTED})
     return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()[:16]
 
 

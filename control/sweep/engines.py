@@ -113,6 +113,7 @@ def run_local(tasks: Sequence[CaseTask], workers: int, retries: int) -> Iterator
                                    initargs=(os.getpid(), env))
         inflight: dict[Future[CaseResult], CaseTask] = {}
         broken: list[CaseTask] = []
+        clean = False
         try:
             while (pending or inflight) and not broken:
                 while pending and len(inflight) < workers:
@@ -148,8 +149,12 @@ def run_local(tasks: Sequence[CaseTask], workers: int, retries: int) -> Iterator
                     else:
                         requeue.append(task)
                 pending.extendleft(reversed(requeue))
+            clean = not broken
         finally:
-            _stop(pool)
+            if clean:  # every case finished: let the workers exit on their own
+                pool.shutdown(wait=True)
+            else:  # interrupted, or a worker died: stop the rest now
+                _stop(pool)
 
 
 # ----- ray -------------------------------------------------------------------------------------------

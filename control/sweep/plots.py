@@ -193,7 +193,8 @@ def write_plots(folder: Path, spec: Any, cases: Sequence[Any], rows: dict[str, d
         return []
     folder.mkdir(parents=True, exist_ok=True)
     n_done = sum(1 for c in cases if rows.get(c.id, {}).get("status") == "done")
-    title = f"{spec.name}: {n_done} of {len(cases)} cases"
+    title = f"{spec.name}: {spec.description} ({n_done} of {len(cases)} cases)" if spec.description else \
+        f"{spec.name}: {n_done} of {len(cases)} cases"
     grid, drawn = spec.grid_axes, spec.drawn_axes
     if not drawn and len(grid) == 2:
         return [heatmap(folder / "max_abs_error_heatmap.png", title, grid, cases, rows, controllers)]

@@ -185,13 +185,14 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, engine: str = "local", wo
         raise ConfigError(f"--engine: unknown '{engine}'; choose one of: {', '.join(ENGINES)}")
     if address and engine != "ray":
         raise ConfigError("--address names a Ray cluster; allowed with --engine ray")
-    n_workers = workers if workers is not None else (os.cpu_count() or 1)
-    if n_workers < 1:
-        raise ConfigError(f"--workers must be >= 1, got {n_workers}")
+    if workers is not None and workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {workers}")
     store = Store(out_dir)
     cases = build_cases(spec, store.root)
     if not cases:
         raise ConfigError(f"{spec.path}: no cases")
+    # a cluster schedules every case over its CPUs unless --workers caps the cases in flight
+    n_workers = workers if workers is not None else (len(cases) if address else (os.cpu_count() or 1))
     controllers = cases[0].scenario.controllers
     if cases[0].scenario.sequence is not None:
         raise ConfigError(f"{spec.path}: the base scenario is a [sequence]; a sweep runs static scenarios")
