@@ -8,7 +8,9 @@ name), ``mode`` (``open``: play the planned volts; ``closed``: first correct eac
 from measurements, at most ``evaluations_per_frame`` of them, then play), ``smooth_v_weight``
 (the term that keeps the volts from chattering between frames: each frame's plan minimises
 ``f(V) + smooth_v_weight |V - V_prev|^2``, f in fractions of L squared, the weight per V^2),
-``compensate_lag`` (plan each frame's volts for the target at the instant its capture is taken),
+``compensate_lag`` (plan each frame's volts for the target at the instant its capture is taken,
+one period after its switch, and pre-shape them in time for the device's response, the twin's
+modes, so that the moving sample shows the planned shape then: :mod:`.lag`),
 ``quantise`` (12-bit port volts in the twin, as on the rig), and ``[sequence.params]``: the
 generator's own keys (``sequence.params.<key>``).
 """

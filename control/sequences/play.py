@@ -1,29 +1,32 @@
-"""Planning a sequence and playing it in time on the twin.
+"""Planning a sequence and playing it in time on the device's clock or the wall clock.
 
 **Plan** (:func:`plan`): per frame, the model-driven inverse (:func:`metatwin.control.inverse.solve_inverse`)
 twice: alone, which gives the frame's reachability (``best_feasible_max_error``: the best the
 coupling model finds within the limits), and with the term ``smooth_v_weight |V - V_prev|^2``
-that keeps the volts from chattering between frames (warm from the previous frame's volts). With
-``compensate_lag`` each frame's volts are planned for the target at the instant the frame's
-capture is taken (one frame period after the switch, when the cameras and the schedule share the
-rate), so the shape the cameras see is the one the target has then.
+that keeps the volts from chattering between frames (warm from the previous frame's volts). The
+run plans each frame for the target at its capture instant (one frame period after its switch)
+when the lag is compensated (:mod:`metatwin.control.sequences.lag` then pre-shapes the volts
+in time), else for the target at its switch.
 
 **Closed mode** (:func:`correct`): each frame's volts are first corrected at rest from
 measurements by the Broyden loop, seeded with the coupling model's C and started from the frame's
 planned volts, at most ``evaluations_per_frame`` measured evaluations a frame.
 
-**Playback** (:func:`play`): the volts switch on the twin's clock every frame period
-(:meth:`metatwin.twin.backend.TwinBackend.apply_timed`; with HIL they travel the rig's code path
-first, :class:`~metatwin.rig.hil.HilBackend`); between switches the twin integrates
-its dynamics (the corotational Newmark integrator); the cameras capture once a frame, just before
-the next switch, through the measurement of the run (the stereo pipeline or ground truth), and
-every capture is scored against the target at its instant. ``static_max_abs_error`` is the
-error of the twin's equilibrium under the frame's volts against the frame's own target.
+**Static errors** (:func:`static_errors`): each frame's volts applied at rest, one after the
+other: the twin's equilibrium under them (or, on the rig, the measured shape at rest) against the
+frame's target, before any reshaping in time.
+
+**Playback** (:func:`play`): the volts switch every frame period on the backend's clock
+(:mod:`metatwin.control.sequences.clock`): the twin's (``apply_timed``/``advance``; with HIL every
+switch travels the rig's code path first as a streamed frame, :class:`~metatwin.rig.hil.HilBackend`),
+or the wall clock where the rig streams the schedule (:class:`~metatwin.core.backend.Streamed`).
+The cameras capture once a frame, just before the next switch, through the measurement of the
+run (the stereo pipeline or ground truth), and every capture is scored against the target at the
+instant it was taken.
 """
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -38,9 +41,8 @@ from metatwin.control.feasible import FeasibleSet
 from metatwin.control.inverse import solve_inverse
 from metatwin.control.measurement import Measure
 from metatwin.core.backend import Clocked
-from metatwin.core.errors import ConfigError
 
-__all__ = ["FrameRecord", "Plan", "correct", "lag_ms", "plan", "play", "quantise_v"]
+__all__ = ["FrameRecord", "Plan", "correct", "lag_ms", "plan", "play", "quantise_v", "static_errors"]
 
 F64 = NDArray[np.float64]
 
@@ -97,56 +99,106 @@ def correct(mp_for: Callable[[F64, int], MeasuredPlant], model: LinearModel, sch
 
 @dataclass(frozen=True)
 class FrameRecord:
-    """One played frame: its switch time ``t_s`` (s), the capture's instant ``capture_t_s`` and
-    its scores against the target then (fractions of L), and the static equilibrium's max |e|
-    against the frame's own target."""
+    """One played frame: its switch time in the schedule ``t_s`` (s) and the instant it was
+    switched ``switched_t_s``, the capture's instant ``capture_t_s`` and its scores against the
+    target then (fractions of L), and, for the target at ``target_t_s`` that the frame's volts are
+    planned for, the error of the static state under them (None where the backend knows no static
+    state and none was measured) and the best feasible error."""
 
     t_s: float
     capture_t_s: float
     max_abs_error: float
     rms_error: float
-    static_max_abs_error: float
+    static_max_abs_error: float | None
     best_feasible_max_error: float
     measured_dz_mm: F64
+    switched_t_s: float = 0.0
+    target_t_s: float = 0.0
 
 
-def play(twin: Any, volts: F64, fps: float, measure: Measure, target_at: Callable[[float], F64],
-         frame_targets_mm: F64, best_feasible: F64, length_mm: float, feasible: FeasibleSet, *,
-         quantise: bool = False, sink: Sink | None = None, on_time: Callable[[float, F64], None] | None = None
-         ) -> tuple[list[FrameRecord], float]:
-    """Play ``volts`` (T, P) on the twin's clock (see the module doc); returns the frames and the
-    wall time of the dynamics (s: the switches and the integration, captures and measurements
-    excluded). ``target_at(t_s)``: the target (K,) (mm) at an instant; ``on_time(t_s, target)``
-    is called before each capture (the recording's time)."""
-    if not isinstance(twin, Clocked):
-        raise ConfigError("a sequence plays on a clocked backend: the twin (--backend twin) or HIL (--backend hil)")
-    period_ms = 1000.0 / fps
-    records: list[FrameRecord] = []
-    dynamics_s = 0.0
-    twin.reset()
-    for k, v in enumerate(volts):
+def static_errors(backend: Any, volts: F64, targets_mm: F64, length_mm: float, feasible: FeasibleSet,
+                  measure: Measure, *, quantise: bool = False) -> F64:
+    """(T,) max |e| (fraction of L) of the static state under each frame's volts (T, P) against
+    its target (T, K), the frames applied at rest one after the other from the 0 V state: the
+    twin's equilibrium where the backend knows it (:class:`~metatwin.core.backend.Clocked`:
+    ``static_dz_mm``), else the measured shape at rest (``apply``, which waits for it to
+    settle, then a capture)."""
+    backend.reset()
+    out = []
+    for v, target in zip(volts, targets_mm, strict=True):
         safe = feasible.project(quantise_v(v) if quantise else v)
-        t0 = time.perf_counter()
-        applied = np.asarray(twin.apply_timed(safe), dtype=float)
-        static = np.asarray(twin.static_dz_mm(), dtype=float)
-        twin.advance(period_ms)
-        dynamics_s += time.perf_counter() - t0
-        t_switch, t_capture = k / fps, (k + 1) / fps
+        backend.apply(safe)
+        if isinstance(backend, Clocked):
+            dz, valid = np.asarray(backend.static_dz_mm(), dtype=float), np.ones(len(target), dtype=bool)
+        else:
+            reading = measure(backend.capture())
+            dz = np.asarray(reading.dz_mm, dtype=float)
+            valid = np.asarray(reading.valid, dtype=bool) & np.isfinite(dz)
+        out.append(score(dz, valid, np.asarray(target, dtype=float), length_mm)[2])
+    backend.reset()
+    return np.asarray(out)
+
+
+def play(backend: Any, volts: F64, fps: float, measure: Measure, target_at: Callable[[float], F64],
+         frame_targets_mm: F64, best_feasible: F64, length_mm: float, feasible: FeasibleSet, *,
+         quantise: bool = False, sink: Sink | None = None, on_time: Callable[[float, F64], None] | None = None,
+         static_max: F64 | None = None, target_times_s: F64 | None = None) -> tuple[list[FrameRecord], float]:
+    """Play ``volts`` (T, P) on the backend's clock (:func:`~metatwin.control.sequences.clock.clock_for`:
+    the device's own, or the wall clock where it streams); returns the frames and the wall time of
+    the dynamics (s: on the device's clock the switches and the integration, captures and
+    measurements excluded; on the wall clock the stream). ``target_at(t_s)``: the target (K,)
+    (mm) at an instant, against which each capture is scored at the instant it was taken;
+    ``on_time(t_s, target)`` is called before each frame is scored (the recording's time).
+    ``frame_targets_mm`` (T, K) and ``target_times_s`` (T,) (default the switch times): the
+    targets the frames' volts are planned for; ``static_max`` (T,): the static errors for them
+    (:func:`static_errors`); without it they come from the device's static state under the
+    played volts (None on the wall clock)."""
+    from metatwin.control.sequences.clock import clock_for
+
+    clock = clock_for(backend, fps)
+    n_frames = len(volts)
+    aims = np.arange(n_frames) / fps if target_times_s is None else np.asarray(target_times_s, dtype=float)
+    shots: list[tuple[int, F64, F64, Any, float, float, float | None]] = []
+    records: list[FrameRecord] = []
+
+    def record(k: int, v: F64, applied: F64, frame: Any, t_switch: float, t_capture: float,
+               smax: float | None) -> None:
         target = np.asarray(target_at(t_capture), dtype=float)
         if on_time is not None:
             on_time(t_capture, target)
-        frame = twin.capture()
         reading = measure(frame)
         dz = np.asarray(reading.dz_mm, dtype=float)
         valid = np.asarray(reading.valid, dtype=bool) & np.isfinite(dz)
         e, loss, emax, erms = score(dz, valid, target, length_mm)
-        _, _, smax, _ = score(static, np.ones_like(valid), frame_targets_mm[k], length_mm)
         if sink is not None:
             truth = None if frame.truth_dz_mm is None else np.asarray(frame.truth_dz_mm, dtype=float)
             sink("sequence", Evaluation(k, "iterate", np.asarray(v, dtype=float), applied, dz, valid, e, loss,
                                         emax, erms, t_capture, truth), frame)
-        records.append(FrameRecord(t_switch, t_capture, emax, erms, smax, float(best_feasible[k]), dz))
-    return records, dynamics_s
+        records.append(FrameRecord(k / fps, t_capture, emax, erms, smax, float(best_feasible[k]), dz, t_switch,
+                                   float(aims[k])))
+
+    clock.start()
+    try:
+        for k, v in enumerate(volts):
+            safe = feasible.project(quantise_v(v) if quantise else v)
+            applied, t_switch = clock.switch_at(k / fps, safe)
+            smax: float | None = None
+            if static_max is not None:
+                smax = float(static_max[k])
+            else:
+                static = clock.static_dz_mm()
+                if static is not None:
+                    smax = score(static, np.ones(len(static), dtype=bool), frame_targets_mm[k], length_mm)[2]
+            frame, t_capture = clock.capture_at((k + 1) / fps)
+            if clock.realtime:
+                shots.append((k, np.asarray(v, dtype=float), applied, frame, t_switch, t_capture, smax))
+            else:
+                record(k, v, applied, frame, t_switch, t_capture, smax)
+    finally:
+        clock.stop()
+    for shot in shots:  # the wall clock's frames, measured once the stream is over
+        record(*shot)
+    return records, clock.dynamics_s
 
 
 def lag_ms(records: list[FrameRecord], target_at: Callable[[float], F64], fps: float,
