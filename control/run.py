@@ -174,8 +174,6 @@ def run_scenario(scn: Scenario, *, backend: str = "twin", rig_address: str = "",
         check_backend(scn, backend, rig_address)
     if video is not None and scn.sequence is None:
         raise ConfigError(f"--video: {scn.path} has no [sequence]; allowed: a sequence scenario")
-    if scn.sequence is not None and backend == "rig":
-        raise ConfigError(f"{scn.path}: a [sequence] plays on the twin's clock; allowed: --backend twin or hil")
     if scn.tracking is not None:
         from metatwin.control.tracking.run import check_tracking
 
