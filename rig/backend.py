@@ -32,7 +32,7 @@ from metatwin.rig.protocol import parse_host_port
 
 DEFAULT_SETTLE_S = 0.1
 #: a streamed frame holds at most this many frame periods before the server drives the safe state
-STALL_PERIODS = 3.0
+STALL_PERIODS = 5.0
 #: the frame period of a stream may be at most this fraction of the server's watchdog
 PERIOD_OF_WATCHDOG = 0.25
 
