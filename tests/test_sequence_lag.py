@@ -104,3 +104,34 @@ def test_the_pre_shaped_schedule_never_leaves_the_feasible_set():
     plan_v = np.array([fs.project(v) for v in plan_v])
     comp = compensate_lag(plan_v, model, resp, FPS, fs, length, smooth_v_weight=1e-4)
     assert all(fs.is_feasible(v) for v in comp.volts)
+
+
+@pytest.mark.slow  # ~1-2 min: 67 ms of the 4x4's motion
+def test_the_modes_predict_the_4x4_s_motion_after_a_step():
+    """A step between two random drives of the 4x4 (0.4 mm at the node that moves most): at the
+    capture one 30 fps frame later the twin's own integrator is 27% of the step off its static
+    shape, the modes' prediction 7%; the validation trusts them."""
+    from metatwin.control.sequences.response import twin_response, validate_response
+    from metatwin.twin.backend import open_twin
+
+    s = get_sample("4x4")
+    rng = np.random.default_rng(1)
+    v1 = rng.uniform(0, 1.0, s.n_ports)
+    v2 = np.clip(v1 + rng.uniform(-0.3, 0.3, s.n_ports), 0, 4)
+    with open_twin(s) as twin:
+        resp = twin_response(twin)
+        assert 19 < resp.f_hz[0] < 21 and 0.15 < resp.zeta[0] < 0.2
+        twin.apply(v1)
+        start = twin.static_dz_mm()
+        twin.apply_timed(v2)
+        final = twin.static_dz_mm()
+        step = float(np.abs(final - start).max())
+        state = ModalState(resp.static_amplitude(start, v1), np.zeros(resp.n_modes))
+        twin.advance(1e3 / FPS)
+        state = resp.advance(state, final, v2, 1e3 / FPS)
+        x = twin.node_dz_mm()
+        model_err = float(np.abs(x - resp.shape_mm(state, final, v2)).max()) / step
+        static_err = float(np.abs(x - final).max()) / step
+        print(f"step {step:.3f} mm: static {100 * static_err:.1f}%, modes {100 * model_err:.1f}% of the step")
+        assert static_err > 0.2 and model_err < 0.1
+        assert validate_response(twin, resp, v1, v2, 1e3 / FPS).trusted
