@@ -14,6 +14,7 @@ perturbed samples missed by 8–10% of L, the experiment-driven loop ended below
 
 from __future__ import annotations
 
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +37,11 @@ def _figure(width_in: float, height_in: float) -> Any:
     fig = Figure(figsize=(width_in, height_in), dpi=110, layout="constrained")
     FigureCanvasAgg(fig)
     return fig
+
+
+def _wrap(title: str, width_in: float) -> str:
+    """``title`` in lines that fit a figure ``width_in`` inches wide (about 10 characters an inch)."""
+    return textwrap.fill(title, max(30, int(10 * width_in)))
 
 
 def _label(axis: Any) -> str:
@@ -83,7 +89,8 @@ def heatmap(path: Path, title: str, axes: Sequence[Any], cases: Sequence[Any], r
         grids[ctl] = g
     finite = np.concatenate([g[np.isfinite(g)] for g in grids.values()] + [np.zeros(1)])
     vmax = float(max(finite.max(), 1e-9))
-    fig = _figure(1.2 + 3.6 * len(controllers), 3.9)
+    width = 1.2 + 3.6 * len(controllers)
+    fig = _figure(width, 3.9)
     panels = fig.subplots(1, len(controllers), squeeze=False)[0]
     im = None
     for ax, ctl in zip(panels, controllers, strict=True):
@@ -104,7 +111,7 @@ def heatmap(path: Path, title: str, axes: Sequence[Any], cases: Sequence[Any], r
         ax.set_title(TITLES.get(ctl, ctl))
     if im is not None:
         fig.colorbar(im, ax=list(panels), label="max |e| (% of L)", shrink=0.9)
-    fig.suptitle(title)
+    fig.suptitle(_wrap(title, width))
     fig.savefig(path)
     return path
 
@@ -128,14 +135,15 @@ def lines(path: Path, title: str, axis: Any, cases: Sequence[Any], rows: dict[st
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title(title)
+    ax.set_title(_wrap(title, 7.0), fontsize=10)
     fig.savefig(path)
     return path
 
 
 def scatter(path: Path, title: str, axes: Sequence[Any], cases: Sequence[Any], rows: dict[str, dict[str, Any]],
             controllers: Sequence[str], metric: str = "max_abs_error") -> Path:
-    fig = _figure(0.6 + 4.2 * len(axes), 3.9)
+    width = 0.6 + 4.2 * len(axes)
+    fig = _figure(width, 3.9)
     panels = fig.subplots(1, len(axes), squeeze=False)[0]
     for ax, axis in zip(panels, axes, strict=True):
         xs = [c.params[axis.key] for c in cases]
@@ -154,14 +162,15 @@ def scatter(path: Path, title: str, axes: Sequence[Any], cases: Sequence[Any], r
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
     panels[0].legend(fontsize=7)
-    fig.suptitle(title)
+    fig.suptitle(_wrap(title, width))
     fig.savefig(path)
     return path
 
 
 def spread(path: Path, title: str, cases: Sequence[Any], rows: dict[str, dict[str, Any]],
            controllers: Sequence[str], metric: str = "max_abs_error") -> Path:
-    fig = _figure(1.5 + 1.6 * len(controllers), 4.2)
+    width = max(6.0, 1.5 + 1.6 * len(controllers))
+    fig = _figure(width, 4.2)
     ax = fig.subplots()
     _bands(ax)
     data = [_values(rows, cases, ctl, metric) for ctl in controllers]
@@ -181,7 +190,7 @@ def spread(path: Path, title: str, cases: Sequence[Any], rows: dict[str, dict[st
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=7, loc="upper right")
-    ax.set_title(title)
+    ax.set_title(_wrap(title, width), fontsize=10)
     fig.savefig(path)
     return path
 
