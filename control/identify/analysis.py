@@ -15,7 +15,9 @@ ones are accounted for is the Schur complement ``S = F_UU - F_UI F_II^-1 F_IU``;
 their resolutions its eigenvectors with a half-width within one unit are the **combinations**
 the data fix. A combination of log keys is a monomial ``prod p_j^e_j`` (``e`` normalised to 1 on
 its key of smallest exponent, and rounded to halves where the rounded one is fixed as well: the
-scaling law's ``B / (E h^3)``); with a lin key among them it is the linear form ``sum e_j u_j``. A parameter in
+scaling law's ``B / (E h^3)``; a key whose part in it is below ``PRUNE`` of the largest is left
+out where the combination stays fixed without it); with a lin key among them it is the linear form
+``sum e_j u_j``. A parameter in
 no fixed combination is **free**.
 
 Eigenvalues below ``EIG_RTOL`` of the largest count as zero: an infinite variance along them
@@ -41,6 +43,9 @@ F64 = NDArray[np.float64]
 
 EIG_RTOL = 1e-13
 V_ATOL = 1e-9
+#: a key whose part in a combination (in resolution units) is below this fraction of the largest
+#: is left out of it where the combination stays fixed without it
+PRUNE = 0.05
 
 
 @dataclass(frozen=True)
@@ -167,12 +172,17 @@ def _combination(e: F64, u_idx: NDArray[np.int64], keys: Sequence[FitKey], by_ke
     def ci_of(exps: F64) -> float:
         return t * math.sqrt(_variance(schur, exps))
 
-    rounded = np.round(2 * e) / 2
+    def fixed(exps: F64) -> bool:  # within one resolution unit, as the eigenvector is
+        return bool(np.any(exps)) and ci_of(exps) <= float(np.linalg.norm(exps * d))
+
     use = e
-    if np.all(np.abs(rounded - e) < 0.05) and np.any(rounded):
-        c = ci_of(rounded)
-        if c <= float(np.linalg.norm(rounded * d)):  # fixed within one resolution unit, as e is
-            use = rounded
+    scaled = np.abs(e * d)
+    pruned = np.where(scaled >= PRUNE * scaled.max(), e, 0.0)  # parts that hardly matter, left out
+    if fixed(pruned):
+        use = pruned
+    rounded = np.round(2 * use) / 2
+    if np.all(np.abs(rounded - use) < 0.05) and fixed(rounded):
+        use = rounded
     ci = ci_of(use)
     names = [keys[int(j)].key for j in u_idx]
     exps = {n: float(x) for n, x in zip(names, use, strict=True) if x != 0}

@@ -8,6 +8,14 @@ by the keys' resolutions) moves the fit units ``u`` (``ln p`` for log keys) to m
 ``s`` the stereo scale (1 unless ``measurement.scale`` is fitted), ``y`` the measured heights. The
 Jacobian is the twin's own sensitivities where it has them and finite differences elsewhere.
 
+**The load path.** The optimiser's trials follow the parameters: each drive settles from its own
+state at the last trial (a few Newton steps, where the path from 0 V through the drives may snap
+through on its way at every trial). Its end is then checked on the device's load path (every
+drive from the one before, from 0 V): where the path's heights differ from the followed ones by
+more than a tenth of the noise floor, the path reached another branch of the serpentines' stable
+states at these parameters, and the fit goes on from the path's states (at most
+``MAX_PATH_ROUNDS`` times); the report's ``optimizer.path_check_max_move_mm`` lists the moves.
+
 **Gauge.** Young's modulus multiplies every beam's stiffness, so with ``pi.young_gpa`` and every
 beam's factor fitted only the products ``E s_b`` enter the shapes (exactly, but for the stubs of cut
 beams): the fit then puts the beams' median factor to 1 (the sample's typical beam is intact, a
@@ -47,6 +55,11 @@ F64 = NDArray[np.float64]
 #: a fit whose RMS residual falls below this fraction of the noise floor has nothing left to fit
 #: (a twin measured by its truth): it stops there
 EXACT_FRACTION = 1e-4
+#: the end of a fit that followed the parameters is on the load path where the path's heights
+#: differ from the followed ones by at most this fraction of the noise floor
+PATH_FRACTION = 0.1
+#: how many times a fit goes on from the load path's states after its end was on another branch
+MAX_PATH_ROUNDS = 3
 
 
 class _Exact(Exception):
@@ -85,15 +98,16 @@ def _errors(pred: F64, drives: Drives, rows: NDArray[np.bool_], length_mm: float
 
 def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_mm: float = 0.01,
              max_evaluations: int = 30, mapper: Mapper | None = None, progress: TextIO | None = sys.stderr,
-             truth: dict[str, float] | None = None) -> FitResult:
-    """Fit ``keys`` of the twin ``start`` to ``drives`` (see the module doc)."""
+             truth: dict[str, float] | None = None, donor: tuple[TwinSetup, Any] | None = None) -> FitResult:
+    """Fit ``keys`` of the twin ``start`` to ``drives`` (see the module doc). ``donor``: a built
+    model (and its setup) the fit's twin may start from (:class:`~metatwin.control.identify.predict.ParametricTwin`)."""
     if not noise_mm > 0:
         raise ConfigError(f"--noise-mm must be > 0, got {noise_mm!r}")
     if max_evaluations < 1:
         raise ConfigError(f"--max-evaluations must be >= 1, got {max_evaluations}")
     t0 = time.perf_counter()
     keys = list(keys)
-    chain = TwinChain(start, drives, mapper)
+    chain = TwinChain(start, drives, mapper, donor)
     n_fit, n_all = drives.n_fit, drives.n_drives
     fit_rows = ~drives.heldout
     held_rows = drives.heldout
@@ -121,7 +135,7 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
 
     def heights(u: F64) -> F64:
         if state["u"] is None or not np.array_equal(u, state["u"]):
-            state["pred"] = chain.predict(setup_at(u), n_fit)
+            state["pred"] = chain.predict(setup_at(u), n_fit, follow="parameters")
             state["u"] = u.copy()
         scale = setup_at(u).scale
         return np.asarray(state["pred"] * scale)
@@ -145,16 +159,33 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
             jac[:, :, scale_j] = h
         return np.asarray(jac[ok] / noise_mm)
 
-    try:
-        sol = least_squares(residual, u0, jac=jacobian, bounds=(lo, hi), x_scale=res, method="trf",
-                            ftol=1e-10, xtol=1e-8, gtol=1e-10, max_nfev=max_evaluations)
-        u = np.asarray(sol.x, dtype=float)
-        status = {"status": int(sol.status), "message": str(sol.message), "nfev": int(sol.nfev),
-                  "njev": int(sol.njev or 0)}
-    except _Exact:
-        u = state["exact"]
-        status = {"status": 5, "message": f"residual below {EXACT_FRACTION:g} of the noise floor",
-                  "nfev": state["n"], "njev": state["n"] - 1}
+    def solve(u_start: F64, budget: int) -> tuple[F64, dict[str, Any]]:
+        n_before = state["n"]
+        try:
+            sol = least_squares(residual, u_start, jac=jacobian, bounds=(lo, hi), x_scale=res, method="trf",
+                                ftol=1e-10, xtol=1e-8, gtol=1e-10, max_nfev=budget)
+            return np.asarray(sol.x, dtype=float), {"status": int(sol.status), "message": str(sol.message)}
+        except _Exact:
+            return state["exact"], {"status": 5, "message": f"residual below {EXACT_FRACTION:g} of the noise floor"}
+        finally:
+            state["rounds"].append(state["n"] - n_before)
+
+    # the fit follows the parameters (cheap small steps) and ends on the device's load path: where
+    # that reaches another branch of the stable states, it goes on from there
+    state["rounds"] = []
+    u, status = solve(u0, max_evaluations)
+    branch_moves: list[float] = []
+    while True:
+        cont = heights(u)
+        on_path = chain.predict(setup_at(u), n_all, follow="path") * setup_at(u).scale
+        state["u"], state["pred"] = u.copy(), on_path[:n_fit] / setup_at(u).scale
+        moved = float(np.max(np.abs(on_path[:n_fit] - cont)[ok]))
+        branch_moves.append(moved)
+        budget = max_evaluations - state["n"]
+        if moved <= PATH_FRACTION * noise_mm or budget < 2 or len(branch_moves) > MAX_PATH_ROUNDS:
+            break
+        u, status = solve(u, budget)
+    status.update({"nfev": state["n"], "rounds": state["rounds"], "path_check_max_move_mm": branch_moves})
     values = {k.key: k.from_fit(float(x)) for k, x in zip(keys, u, strict=True)}
 
     # the gauge of E and the beams' factors
@@ -175,7 +206,7 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
                         "the beams' median factor is 1"}
         analysed = [j for j in analysed if j != ref]
     fitted = setup_at(u)
-    pred = chain.predict(fitted, n_fit) * fitted.scale
+    pred = chain.predict(fitted, n_fit, follow="parameters") * fitted.scale  # (the gauge moves no state)
     r_mm = (pred - y)[ok]
     jac = chain.jacobian(keys) * fitted.scale
     if scale_j is not None:
@@ -183,8 +214,7 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     a_keys = [keys[j] for j in analysed]
     ana = analyse(jac[ok][:, analysed], r_mm, a_keys, u[analysed], noise_mm)
     rms = float(np.sqrt(np.mean(r_mm**2)))
-    full = chain.predict(fitted, n_all) * fitted.scale
-    held = _errors(full[n_fit:], drives, held_rows, length) if held_rows.any() else (math.nan, math.nan)
+    held = _errors(on_path[n_fit:], drives, held_rows, length) if held_rows.any() else (math.nan, math.nan)
 
     params: dict[str, Any] = {}
     for key, ci_u, ident, uj in zip(a_keys, ana.ci95, ana.identified, u[analysed], strict=True):

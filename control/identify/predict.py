@@ -59,20 +59,31 @@ def _structure(setup: TwinSetup) -> tuple[Any, ...]:
 
 
 class ParametricTwin:
-    """The mechanics model at a setup, from as few builds as possible (see the module doc)."""
+    """The mechanics model at a setup, from as few builds as possible (see the module doc).
 
-    def __init__(self, setup: TwinSetup) -> None:
+    ``donor``: a model built already at another setup (the plant twin of a rehearsal) that this
+    one can start from where the two differ only in what the tensors carry: its tensors are then
+    replaced by this setup's (no build; nothing of the donor's values is left in the model)."""
+
+    def __init__(self, setup: TwinSetup, donor: tuple[TwinSetup, Any] | None = None) -> None:
         self.builds = 0
-        self._rebuild(setup)
+        if donor is not None and setup.sim.model == "corot" and _structure(donor[0]) == _structure(setup):
+            self._adopt(*donor)
+            self.model(setup)
+        else:
+            self._rebuild(setup)
 
     @property
     def corot(self) -> bool:
         return self.base.sim.model == "corot"
 
     def _rebuild(self, setup: TwinSetup) -> None:
-        self.base = setup
-        self.base_model = build_model(setup)
+        self._adopt(setup, build_model(setup))
         self.builds += 1
+
+    def _adopt(self, setup: TwinSetup, model: Any) -> None:
+        self.base = setup
+        self.base_model = model
         self._last: tuple[TwinSetup, Any] = (setup, self.base_model)
         self._lorentz: dict[Any, dict[str, F64]] = {}
         self.unit_mass: tuple[dict[str, F64], F64] | None = None
@@ -184,17 +195,19 @@ class TwinChain:
     from the zero state (the drives' ``zero``), without the stereo scale; ``jacobian`` their
     derivatives (n, K, p) in the fit keys' units at the last predicted setup.
 
-    Every prediction follows the device's load path at that setup: the 0 V state (from the last
-    one's: it is unique, the sag under gravity), then each drive from the state the drive before
-    left (from the 0 V state where the device was reset), as the device was driven. So a
-    prediction is a function of the parameters alone, whatever was predicted before (a fit's
-    objective must be: a state carried over from other parameters could sit on another branch
-    of the serpentines' stable states than the load path reaches, and make it depend on the
-    order of the fit's trials)."""
+    A prediction along the path (``follow = "path"``) follows the device's load path at that
+    setup: the 0 V state (from the last one's: it is unique, the sag under gravity), then each
+    drive from the state the drive before left (from the 0 V state where the device was reset),
+    as the device was driven: a function of the parameters alone, whatever was predicted before.
+    Following the parameters instead (``"parameters"``: each drive from its own last state) is
+    cheaper for the small steps of a converging fit, but a state carried over from other
+    parameters can sit on another branch of the serpentines' stable states than the load path
+    reaches; the fit therefore ends on the path (:func:`metatwin.control.identify.fit.fit_twin`)."""
 
-    def __init__(self, setup: TwinSetup, drives: Drives, mapper: Mapper | None = None) -> None:
+    def __init__(self, setup: TwinSetup, drives: Drives, mapper: Mapper | None = None,
+                 donor: tuple[TwinSetup, Any] | None = None) -> None:
         self.drives = drives
-        self.twin = ParametricTwin(setup)
+        self.twin = ParametricTwin(setup, donor)
         self.intact = ParametricTwin(setup.intact()) if drives.zero == "intact" else None
         net = build_network(setup.sample, cut=setup.perturbation.cut)
         self.currents = np.asarray(drives.volts_v, dtype=float) @ net.current_matrix.T  # (N, B) mA
@@ -207,8 +220,11 @@ class TwinChain:
         self._n = 0
 
     # ----- prediction -----------------------------------------------------------------------
-    def predict(self, setup: TwinSetup, n: int) -> F64:
-        """(n, K) heights (mm) of drives ``0..n-1`` from the zero state at ``setup``."""
+    def predict(self, setup: TwinSetup, n: int, follow: str = "path") -> F64:
+        """(n, K) heights (mm) of drives ``0..n-1`` from the zero state at ``setup``: along the
+        device's load path (``follow = "path"``), or each drive from its own state at the last
+        prediction (``"parameters"``: a small change of the parameters is a few Newton steps
+        where the path from 0 V may snap through on its way; the fit checks its end on the path)."""
         model = self.twin.model(setup)
         none = np.zeros(self.currents.shape[1])
         self.q0 = _settle(setup, model, none, self.q0)
@@ -221,7 +237,9 @@ class TwinChain:
         out = np.empty((n, len(zero)))
         prev = self.q0
         for i in range(n):
-            q = _settle(setup, model, self.currents[i], self.q0 if self.drives.restart[i] else prev)
+            own = self.states[i] if follow == "parameters" else None
+            q = _settle(setup, model, self.currents[i], own if own is not None else
+                        self.q0 if self.drives.restart[i] else prev)
             self.states[i] = q
             self.settles += 1
             prev = q

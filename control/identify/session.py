@@ -60,14 +60,15 @@ def start_setup(scn: Scenario) -> TwinSetup:
 
 
 def acquire(scn: Scenario, opts: IdentifyOptions, truth: Scenario | None = None,
-            progress: TextIO | None = sys.stderr) -> Drives:
+            progress: TextIO | None = sys.stderr) -> tuple[Drives, tuple[TwinSetup, Any] | None]:
     """The measured drives: from ``opts.from_folder``, or a fresh probe set on ``opts.backend``
-    (its plant ``truth``, default ``scn``)."""
+    (its plant ``truth``, default ``scn``); and, where the plant is a twin, its setup and model
+    (a donor the fit's twin can start from without a build of its own)."""
     if opts.from_folder:
         if truth is not None:
             raise ConfigError("--truth-set: a run folder's measurements are what they are; use it with a fresh probe "
                               "set (no --from)")
-        return run_folder_drives(opts.from_folder, scn, opts.max_drives, opts.heldout)
+        return run_folder_drives(opts.from_folder, scn, opts.max_drives, opts.heldout), None
     from metatwin.control.evaluate import MeasuredPlant
     from metatwin.control.plants import (
         TruthOnly,
@@ -76,6 +77,7 @@ def acquire(scn: Scenario, opts: IdentifyOptions, truth: Scenario | None = None,
         make_measure,
         open_plant,
         scenario_feasible_set,
+        twin_of,
     )
 
     plant_scn = truth or scn
@@ -94,9 +96,13 @@ def acquire(scn: Scenario, opts: IdentifyOptions, truth: Scenario | None = None,
         measure = make_measure(scn.measurement.source, plant_scn, plant, cal)
         mp = MeasuredPlant(plant, measure, feasible, np.zeros(sample.n_nodes), sample.length_mm, name="identify",
                            sink=_ProbeProgress(progress))
-        return measure_drives(mp, fit_v, held_v,
-                              f"{len(fit_v)} + {len(held_v)} {opts.probe_set} probes on {opts.backend} "
-                              f"({scn.measurement.source} measurement)")
+        drives = measure_drives(mp, fit_v, held_v,
+                                f"{len(fit_v)} + {len(held_v)} {opts.probe_set} probes on {opts.backend} "
+                                f"({scn.measurement.source} measurement)")
+        twin = twin_of(opened)
+        donor = None if twin is None else (
+            TwinSetup(twin.sample, twin.field_spec, twin.perturbation, twin.sim), twin.reduced)
+        return drives, donor
 
 
 class _ProbeProgress:
@@ -115,10 +121,10 @@ def identify(scn: Scenario, opts: IdentifyOptions, *, truth: Scenario | None = N
     """Measure (or read) the drives and fit ``opts.fit`` of the scenario's twin to them."""
     start = start_setup(scn)
     keys = parse_fit(opts.fit, start.sample, start.perturbation.cut, opts.resolution)
-    drives = acquire(scn, opts, truth, progress)
+    drives, donor = acquire(scn, opts, truth, progress)
     with get_mapper(opts.fanout, opts.workers) as mapper:
         result = fit_twin(start, keys, drives, noise_mm=opts.noise_mm, max_evaluations=opts.max_evaluations,
-                          mapper=mapper, progress=progress, truth=truth_values)
+                          mapper=mapper, progress=progress, truth=truth_values, donor=donor)
     result.report["scenario"] = scn.name
     result.report["backend"] = "run folder" if opts.from_folder else opts.backend
     if scn.params:

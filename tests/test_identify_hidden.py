@@ -1,0 +1,116 @@
+"""The identification against hidden truths: a plant twin with parameters the fit does not see
+(``--truth-set``: B = 0.205 T, E = 2.9 GPa, the sample at dx = 3 mm, dy = -2 mm, dtheta = 5 deg in
+the magnet, beam row1.2 at 60% of its stiffness), measured by its truth (fast) and through the
+stereo pipeline (slow), fitted from the nominal twin; then the fitted twin predicts held-out
+drives, and its parameter file drives the twin's own commands."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from metatwin.control.cli.main import main
+from metatwin.control.identify.paramfile import read_params
+
+TRUTH = {"field.tesla": 0.205, "pi.young_gpa": 2.9, "field.dx_mm": 3.0, "field.dy_mm": -2.0,
+         "field.dtheta_deg": 5.0}
+DAMAGED, FACTOR = "row1.2", 0.6
+TRUTH_SET = [a for k, v in TRUTH.items() for a in ("--truth-set", f"{k}={v}")] + [
+    "--truth-set", f"perturbation.stiffness={DAMAGED}:{FACTOR}"]
+POSE = ("field.dx_mm", "field.dy_mm", "field.dtheta_deg")
+
+
+def _identify(tmp_path, capsys, fit, *extra):
+    out = tmp_path / "twin_params.toml"
+    code = main(["identify", "--fit", fit, "--out", str(out), "--set", "field.model=magnet", *TRUTH_SET,
+                 "--json", "--quiet", *extra])
+    assert code == 0
+    return json.loads(capsys.readouterr().out), out
+
+
+def _value(report, key):
+    """A key's fitted value: identified (with its interval) or not (the fit's point)."""
+    return report["params"][key]["value"] if key in report["params"] else report["fitted"][key]
+
+
+def _b_over_e(report):
+    """B / E as the report fixes it: from both identified values, or from its combination."""
+    p = report["params"]
+    if "field.tesla" in p and "pi.young_gpa" in p:
+        return p["field.tesla"]["value"] / p["pi.young_gpa"]["value"]
+    for combo in report["combinations"].values():
+        e = combo["exponents"]
+        if set(e) == {"field.tesla", "pi.young_gpa"} and e["field.tesla"] == -e["pi.young_gpa"]:
+            return combo["value"] ** (1.0 if e["field.tesla"] > 0 else -1.0)
+    raise AssertionError(f"B / E is neither identified nor a combination: {report['combinations']}")
+
+
+def _check_recovery(report, damaged_tol=0.1):
+    assert _b_over_e(report) == pytest.approx(TRUTH["field.tesla"] / TRUTH["pi.young_gpa"], rel=0.02)
+    for key, tol in zip(POSE, (0.5, 0.5, 1.0), strict=True):
+        assert abs(_value(report, key) - TRUTH[key]) <= tol, key
+    assert _value(report, f"perturbation.stiffness.{DAMAGED}") == pytest.approx(FACTOR, rel=damaged_tol)
+    # every identified value's interval holds the truth (to within round-off)
+    for key, p in report["params"].items():
+        truth = TRUTH.get(key, FACTOR if key.endswith(DAMAGED) else 1.0 if key.startswith("perturbation.") else None)
+        if truth is not None:
+            assert abs(p["value"] - truth) <= max(p["ci95"], 1e-6 * abs(truth)), key
+    # the fitted twin predicts drives it was not fitted to, the nominal twin misses them by more
+    assert report["heldout_max_abs_error"] < 0.02
+    assert report["nominal_heldout_max_abs_error"] > 2 * report["heldout_max_abs_error"]
+
+
+def test_hidden_truth_measured_by_its_truth(tmp_path, capsys):
+    """Fast: a walk of small drives (cheap warm settles), the field, the modulus, the pose and the
+    damaged beam's factor. The truth is exact, so the fit ends on it; what the report calls fixed
+    is judged at the 10 um noise floor."""
+    report, out = _identify(tmp_path, capsys,
+                            "field.tesla,pi.young_gpa,field.dx_mm,field.dy_mm,field.dtheta_deg,"
+                            f"perturbation.stiffness.{DAMAGED}",
+                            "--set", "measurement.source=truth", "--probe-set", "walk", "--probes", "6",
+                            "--heldout", "2", "--probe-amplitude", "0.15", "--walk-step-v", "0.25")
+    _check_recovery(report)
+    for key, value in TRUTH.items():  # on exact data every fitted value is the truth's
+        assert report["fitted"][key] == pytest.approx(value, rel=1e-3, abs=1e-3)
+    assert report["residual_rms_mm"] < 1e-5
+    assert report["truth"]["field.tesla"] == 0.205
+    tables = read_params(out)
+    assert tables["field"]["model"] == "magnet"
+    assert tables["perturbation"]["stiffness"][0].startswith(f"{DAMAGED}:")
+    assert math.isclose(tables["pi"]["young_gpa"], report["fitted"]["pi.young_gpa"], rel_tol=1e-6)
+
+
+@pytest.mark.slow
+def test_hidden_truth_through_the_stereo_pipeline(tmp_path, capsys):
+    """Slow (minutes): the rendered stereo pair measures the hidden twin; every beam's factor is
+    fitted with the field, the modulus and the pose (the gauge puts the beams' median at 1), the
+    damaged beam is found and the fitted twin, applied with --params, settles the held-out drive
+    as the hidden twin does."""
+    report, out = _identify(tmp_path, capsys,
+                            "field.tesla,pi.young_gpa,field.dx_mm,field.dy_mm,field.dtheta_deg,perturbation.stiffness.*",
+                            "--probe-set", "walk", "--probes", "24", "--heldout", "4", "--probe-amplitude", "0.6",
+                            "--walk-step-v", "0.3", "--max-evaluations", "25")
+    print(json.dumps({k: report[k] for k in ("params", "combinations", "unidentified", "gauge", "residual_rms_mm",
+                                             "heldout_max_abs_error", "nominal_heldout_max_abs_error", "wall_s")},
+                     indent=1))
+    _check_recovery(report)
+    factors = {k.removeprefix("perturbation.stiffness."): _value(report, k) for k in report["fitted"]
+               if k.startswith("perturbation.stiffness.")}
+    assert min(factors, key=factors.get) == DAMAGED
+    others = [f for b, f in factors.items() if b != DAMAGED]
+    assert max(abs(f - 1.0) for f in others) < 0.1  # the intact beams read as intact
+    assert report["gauge"]["reference"].startswith("perturbation.stiffness.")
+    assert read_params(out)["perturbation"]["stiffness"]
+    volts = "4,0,2,0,0,3,0,1,0,0,4,0,2,0,0,3"
+    heights = {}
+    hidden = ["--set", "field.model=magnet", *[a.replace("--truth-set", "--set") for a in TRUTH_SET]]
+    for name, args in (("fitted", ["--params", str(out)]), ("hidden", hidden),
+                       ("nominal", ["--set", "field.model=magnet"])):
+        assert main(["settle", "--sample", "4x4", "--volts", volts, "--json", *args]) == 0
+        heights[name] = json.loads(capsys.readouterr().out)["node_z_mm"]
+    miss = {k: max(abs(a - b) for a, b in zip(heights[k], heights["hidden"], strict=True)) / 18.0
+            for k in ("fitted", "nominal")}
+    print("settle miss, fraction of L:", miss)
+    assert miss["fitted"] < 0.02 and miss["nominal"] > miss["fitted"]
