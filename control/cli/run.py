@@ -85,6 +85,13 @@ def _run(args: argparse.Namespace) -> int:
                        video=Path(args.video) if args.video else None)
     if args.json:
         print(json.dumps({**out.summary, "rrd": str(out.rrd)}, indent=1))
+    elif "tracking" in out.summary:
+        t = out.summary["tracking"]
+        print(f"tracking ({t['controller']}): {t['frames']} frames of {', '.join(t['gestures'])}; max |e| "
+              f"{100 * t['max_abs_error']:.2f}% L, RMS {100 * t['rms_error']:.2f}% L, at most "
+              f"{t['max_iterations']} iterations a frame after the rest pose, "
+              f"{t['mean_wall_s_per_frame']:.2f} s a frame")
+        print(f"recording: {out.rrd}")
     elif "sequence" in out.summary:
         q = out.summary["sequence"]
         print(f"sequence ({q['generator']}, {q['mode']}): {q['frames']} frames at {q['fps']:g} fps, "
