@@ -178,3 +178,15 @@ def test_the_command_refuses_with_one_line(argv, msg, capsys, tmp_path):
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and msg in err[0]
+
+
+def test_the_twin_commands_take_the_parameter_file_under_their_set(tmp_path, capsys):
+    """``metatwin network --params``: the file's cut opens the beam, and ``--set`` goes over it."""
+    params = write_params(tmp_path / "p.toml", {"perturbation": {"cut": ["row1.2"]}})
+    assert main(["network", "--sample", "4x4", "--params", str(params), "--json"]) == 0
+    beams = {b["name"]: b for b in json.loads(capsys.readouterr().out)["beams"]}
+    assert beams["row1.2"]["open"] and not beams["row1.1"]["open"]
+    assert main(["network", "--sample", "4x4", "--params", str(params), "--set", "perturbation.cut=col0.1",
+                 "--json"]) == 0
+    beams = {b["name"]: b for b in json.loads(capsys.readouterr().out)["beams"]}
+    assert beams["col0.1"]["open"] and not beams["row1.2"]["open"]
