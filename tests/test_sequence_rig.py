@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -87,18 +88,18 @@ def test_a_schedule_streams_at_the_frame_rate_and_a_stalled_stream_goes_safe(srv
     with _rig(srv) as rig:
         clock = WallClock(rig, FPS)
         clock.start()
-        captures = []
         for k, v in enumerate(volts):
             clock.switch_at(k / FPS, v)
-            frame, t_capture = clock.capture_at((k + 1) / FPS)
-            assert isinstance(frame, Frame) and np.allclose(frame.volts, rig.client.last_ack.volts)
-            captures.append(t_capture)
+            clock.capture_at((k + 1) / FPS)  # the camera thread's
         # the stream stops here without its end: the server holds the last frame STALL_PERIODS periods
         last_write = rig.stream_acks[-1][1]
         state = _wait_safe(srv, 2.0)
         after = _status(srv)
         stalled_ms = 1e3 * (state["t_s"] - last_write)  # the server's clock, on both sides
         writes = np.array([t for _, t in rig.stream_acks])
+        clock.stop()
+        captures = [t for _, t in clock.captures]
+        assert len(captures) == 12 and all(isinstance(f, Frame) for f, _ in clock.captures)
     period = 1e3 / FPS
     sent_late = np.array(clock.switch_s) * 1e3 - np.arange(12) * period  # the client's instants, ms late
     assert np.all(sent_late > -0.5) and float(np.median(sent_late)) < 0.5 * period
@@ -239,3 +240,52 @@ def test_hil_switches_the_plant_s_clock_with_stream_frames():
         assert plant.advanced_ms == pytest.approx(33.3)
         time.sleep(0.3)  # no stall timer: the frame holds until the watchdog
         assert hil.client.holding()
+
+
+@pytest.mark.slow  # ~1-2 min: a twin for the replayed scene and the response, the stereo pipeline
+def test_metatwin_run_plays_a_sequence_on_an_emulated_rig(tmp_path):
+    """``metatwin run SEQ.toml --backend rig`` against ``metatwin rig serve --emulate`` with the
+    flat twin scene replayed as the cameras: the run streams the schedule, measures every shot
+    with the stereo pipeline, and leaves the device safe."""
+    import cv2
+
+    from metatwin.control.coupling import LinearModel, save_model
+    from metatwin.control.plants import calibration_for, open_twin_for
+    from metatwin.control.scenario import load_scenario
+    from metatwin.rig.auth import load_key, new_key, write_key
+
+    path = _frames_scenario(tmp_path, True)
+    scn = load_scenario(path)
+    with open_twin_for(scn, perturbed=False) as twin:
+        twin.reset()
+        frame = twin.capture()
+    replay = tmp_path / "replay"
+    replay.mkdir()
+    for side, image in (("left", frame.left), ("right", frame.right)):
+        cv2.imwrite(str(replay / f"{side}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    cal = calibration_for(scn, "twin", tmp_path)
+    rng = np.random.default_rng(2)
+    c = rng.normal(0.0, 0.4, (SAMPLE.n_nodes, SAMPLE.n_ports))
+    c -= c.mean(axis=1, keepdims=True)
+    save_model(LinearModel(SAMPLE.name, c, np.zeros(SAMPLE.n_ports), np.zeros(SAMPLE.n_nodes), "test"),
+               tmp_path / "model.json")
+    key_file = write_key(tmp_path / "rig.key", new_key())
+    with start_server(SAMPLE.name, watchdog_ms=1000, state_file=tmp_path / "state.json", stderr=subprocess.DEVNULL,
+                      key=load_key(key_file)) as srv:
+        res = subprocess.run(
+            [sys.executable, "-m", "metatwin.control.cli", "run", str(path), "--backend", "rig", "--rig", srv.address,
+             "--rig-key", str(key_file), "--json", "--quiet", "--out", str(tmp_path / "run"),
+             "--set", f"model.file={tmp_path / 'model.json'}", "--set", f"measurement.calibration={cal}",
+             "--set", f"hil.cameras={replay}", "--set", "model.source=vision"],
+            capture_output=True, text=True, timeout=900)
+        assert res.returncode == 0, res.stderr[-2000:]
+        with RigClient(srv.host, srv.port, MATRIX, Limits(), role="monitor", key=srv.key) as mon:
+            status = mon.status()
+        final = srv.state()
+    summary = json.loads(res.stdout)
+    seq = summary["sequence"]
+    assert summary["backend"] == "rig" and seq["clock"] == "wall" and len(summary["frames"]) == 6
+    assert seq["switch_late_ms"]["median"] < 0.5e3 / FPS  # the stream keeps its rate, the cameras or not
+    assert seq["capture_late_ms"]["max"] > 0
+    assert all(f["static_max_abs_error"] is not None and np.isfinite(f["max_abs_error"]) for f in summary["frames"])
+    assert _safe(final) and status["safe"] and status["stream_stalls"] == 0

@@ -153,12 +153,12 @@ def play(backend: Any, volts: F64, fps: float, measure: Measure, target_at: Call
     targets the frames' volts are planned for; ``static_max`` (T,): the static errors for them
     (:func:`static_errors`); without it they come from the device's static state under the
     played volts (None on the wall clock)."""
-    from metatwin.control.sequences.clock import clock_for
+    from metatwin.control.sequences.clock import WallClock, clock_for
 
     clock = clock_for(backend, fps)
     n_frames = len(volts)
     aims = np.arange(n_frames) / fps if target_times_s is None else np.asarray(target_times_s, dtype=float)
-    shots: list[tuple[int, F64, F64, Any, float, float, float | None]] = []
+    shots: list[tuple[int, F64, F64, float, float | None]] = []
     records: list[FrameRecord] = []
 
     def record(k: int, v: F64, applied: F64, frame: Any, t_switch: float, t_capture: float,
@@ -189,15 +189,17 @@ def play(backend: Any, volts: F64, fps: float, measure: Measure, target_at: Call
                 static = clock.static_dz_mm()
                 if static is not None:
                     smax = score(static, np.ones(len(static), dtype=bool), frame_targets_mm[k], length_mm)[2]
-            frame, t_capture = clock.capture_at((k + 1) / fps)
-            if clock.realtime:
-                shots.append((k, np.asarray(v, dtype=float), applied, frame, t_switch, t_capture, smax))
+            if isinstance(clock, WallClock):
+                clock.capture_at((k + 1) / fps)  # the camera thread takes it
+                shots.append((k, np.asarray(v, dtype=float), applied, t_switch, smax))
             else:
+                frame, t_capture = clock.capture_at((k + 1) / fps)
                 record(k, v, applied, frame, t_switch, t_capture, smax)
     finally:
         clock.stop()
-    for shot in shots:  # the wall clock's frames, measured once the stream is over
-        record(*shot)
+    if isinstance(clock, WallClock):  # the wall clock's shots, measured once the stream is over
+        for (k, v, applied, t_switch, smax), (frame, t_capture) in zip(shots, clock.captures, strict=True):
+            record(k, v, applied, frame, t_switch, t_capture, smax)
     return records, clock.dynamics_s
 
 

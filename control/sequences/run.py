@@ -161,8 +161,9 @@ def run_sequence(scn: Scenario, plant: Backend, measure: Measure, model: LinearM
     if lag:
         summary["lag_compensation"] = lag
     if not isinstance(plant, Clocked):
-        late = [r.switched_t_s - r.t_s for r in records]
-        summary["switch_late_ms"] = {"median": 1e3 * float(np.median(late)), "max": 1e3 * float(np.max(late))}
+        for key, late in (("switch_late_ms", [r.switched_t_s - r.t_s for r in records]),
+                          ("capture_late_ms", [r.capture_t_s - r.t_s - 1.0 / cfg.fps for r in records])):
+            summary[key] = {"median": 1e3 * float(np.median(late)), "max": 1e3 * float(np.max(late))}
     frames = [{"t_s": r.t_s, "switched_t_s": r.switched_t_s, "capture_t_s": r.capture_t_s,
                "target_t_s": r.target_t_s, "max_abs_error": r.max_abs_error, "rms_error": r.rms_error,
                "static_max_abs_error": r.static_max_abs_error,
