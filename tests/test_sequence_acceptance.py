@@ -18,7 +18,7 @@ from metatwin.control.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(4 * 3600)]
 
 
 def _run(scenario: str, folder: Path, backend: str = "twin", **sets: str) -> dict:
