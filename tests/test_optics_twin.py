@@ -177,3 +177,25 @@ def test_top_camera_intrinsics_from_tilted_boards(twin) -> None:  # type: ignore
     assert cam.rms_px < 0.5
     assert abs(cam.K[0, 0] / ideal[0, 0] - 1) < 0.01 and abs(cam.K[1, 1] / ideal[1, 1] - 1) < 0.01
     assert np.all(np.abs(cam.K[:2, 2] - ideal[:2, 2]) < 4.0)
+
+
+@pytest.mark.slow  # two more twins of the 3x3 (~30 s)
+def test_patch_stiffness_is_rigid_enough() -> None:
+    """Patch arms 10x stiffer than PATCH_STIFFNESS change the node heights and tilts by < 1e-4 mm
+    and 1e-4 rad: the patch is rigid for the sample's loads."""
+    from metatwin.twin.backend import open_twin
+    from metatwin.twin.statics import patches
+
+    out = []
+    saved = patches.PATCH_STIFFNESS
+    try:
+        for factor in (saved, 10 * saved):
+            patches.PATCH_STIFFNESS = factor
+            t = open_twin(get_sample("3x3-optical"))
+            t.apply(DRIVE)
+            _, rot = t.node_frames()
+            out.append((t.node_dz_mm(), rot[:, :, 2]))
+    finally:
+        patches.PATCH_STIFFNESS = saved
+    assert np.max(np.abs(out[0][0] - out[1][0])) < 1e-4
+    assert np.max(np.abs(out[0][1] - out[1][1])) < 1e-4

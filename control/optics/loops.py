@@ -252,7 +252,8 @@ def run_broyden(plant: OpticalPlant, rm: ResidualModel, x0: F64, cfg: OpticsConf
 class Extreme:
     """The highest (``sign = +1``) or lowest (-1) u5 with the spots overlapping: the volts (P,),
     u5 (mm) and spot distance (mm) there, SLSQP's message and whether the spots are within
-    ``overlap_tol_mm``."""
+    ``overlap_tol_mm``; ``path``: the admissible points the search stepped through, start to end
+    (the way to bring another twin or the device there along the same states)."""
 
     sign: int
     volts: F64
@@ -260,6 +261,7 @@ class Extreme:
     spot_distance_mm: float
     overlap: bool
     message: str
+    path: tuple[F64, ...] = ()
 
 
 def extreme_u5(plant: OpticalPlant, x0: F64, cfg: OpticsConfig, sign: int, max_iterations: int = 15) -> Extreme:
@@ -326,6 +328,7 @@ def extreme_u5(plant: OpticalPlant, x0: F64, cfg: OpticsConfig, sign: int, max_i
     x = fs.project(np.asarray(x0, dtype=float))
     fx = value(x)
     box, message, steps = 1.0, "box below 0.02 V", 0
+    path = [x.copy()]
     while steps < max_iterations and box >= 0.02:
         steps += 1
         b = fs.bounds(x - box, x + box)
@@ -336,6 +339,7 @@ def extreme_u5(plant: OpticalPlant, x0: F64, cfg: OpticsConfig, sign: int, max_i
         gain = sign * (fn[12] - fx[12])
         if admissible(fn) and gain > 1e-4:
             x, fx = xn, fn
+            path.append(x.copy())
             box = min(2.0 * box, 2.0)
         else:
             box *= 0.5
@@ -345,4 +349,4 @@ def extreme_u5(plant: OpticalPlant, x0: F64, cfg: OpticsConfig, sign: int, max_i
     else:
         message = f"{max_iterations} steps" if steps >= max_iterations else message
     dist = float(np.linalg.norm(fx[0:2]))
-    return Extreme(sign, x, float(fx[12]), dist, admissible(fx), message)
+    return Extreme(sign, x, float(fx[12]), dist, admissible(fx), message, tuple(path))

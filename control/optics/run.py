@@ -19,7 +19,8 @@ run's recording and returns the summary's ``optics`` and ``controllers`` entries
    is applied once more and checked: the spots by the top camera, u5 by the stereo pair (the
    paper's ex-situ check), and on the twin both against the truth.
 5. The extremes: the highest and lowest u5 that overlap the spots, on the model twin, from the
-   first overlapping answer (``hybrid`` first); both applied to the plant and measured.
+   first overlapping answer (``hybrid`` first); both applied to the plant, reached the way the
+   model twin went (slowly to the answer, then through the search's steps), and measured.
 6. The centre line's profile (the model twin) of the highest, lowest and optimised answers,
    and the stereo-measured nodes of the optimised one.
 """
@@ -313,7 +314,7 @@ def _extremes(cfg: OpticsConfig, mplant: OpticalPlant, rm: ResidualModel, start:
     mt = mplant.backend
     mt.reset()
     _ramp(mt, feasible, feasible.centre_v, start)
-    first = mplant.evaluate(start, kind="probe")
+    first = mplant.evaluate(start, kind="probe")  # the plant's answer seen on the model twin
     x0 = np.asarray(start, dtype=float)
     if not (first.found and first.spot_distance_mm <= s.overlap_tol_mm):
         # the plant's answer need not overlap the spots on the model twin (a perturbed plant):
@@ -331,9 +332,10 @@ def _extremes(cfg: OpticsConfig, mplant: OpticalPlant, rm: ResidualModel, start:
         mt.apply(ex.volts)
         profiles[key] = line_profile_mm(mt, centre_line)
         op = OpticalPlant(plant, feasible, reader, u5_reader, cfg, twin=twin, node=node, name=key, sink=progress_sink)
-        plant.reset()  # to the extreme along the model twin's way: via the loop's answer, slowly
-        _ramp(plant, feasible, feasible.centre_v, start)
-        _ramp(plant, feasible, start, ex.volts)
+        plant.reset()  # to the extreme the model twin's way: to the loop's answer, then the search's steps
+        _ramp(plant, feasible, feasible.centre_v, x0)
+        for a, b in zip((x0, *ex.path), (*ex.path, ex.volts), strict=True):
+            _ramp(plant, feasible, a, b, steps=RAMP_STEPS // 2)
         check = op.evaluate(ex.volts, kind="check")
         sink.text(f"{key} u5 with the spots overlapping (model twin): {ex.u5_mm:.3f} mm, d = {ex.spot_distance_mm:.3f} "
                   f"mm ({ex.message}); on the plant: d = {check.spot_distance_mm:.3f} mm, u5 = {check.u5_mm:.3f} mm")
