@@ -28,7 +28,7 @@ __all__ = ["main"]
 def _from_camera(source: str, width: int | None, height: int | None, save: Path | None) -> list[np.ndarray]:
     from metatwin.rig.cameras import open_mono
 
-    images = []
+    images: list[np.ndarray] = []
     with open_mono(source, width=width, height=height) as cam:
         while True:
             answer = input(f"pose {len(images) + 1}: hold the board still and press Enter (q ends) ")

@@ -114,7 +114,8 @@ class OpticsLog:
         rec.log(f"{controller}/drive/volts", rr.BarChart(ev.applied_v))
 
     def _scene(self, controller: str) -> None:
-        rec = self.rec
+        rec, twin = self.rec, self.twin
+        assert twin is not None
         if controller not in self._screen_logged:
             scr = self.bench.screen
             c = [scr.world_mm(np.array(p)) for p in ((-scr.half_u_mm, -scr.half_v_mm), (scr.half_u_mm, -scr.half_v_mm),
@@ -122,7 +123,7 @@ class OpticsLog:
             rec.log(f"{controller}/scene/screen", rr.LineStrips3D([[*c, c[0]]], colors=[200, 200, 200]), static=True)
             self._screen_logged.add(controller)
         strips, colors = [], []
-        for laser, tr in zip(self.bench.lasers, self.twin.optics.trace(), strict=True):
+        for laser, tr in zip(self.bench.lasers, twin.optics.trace(), strict=True):
             rgb = COLORS_RGB.get(laser.color, (255, 255, 255))
             if np.all(np.isfinite(tr.hit_mm)):
                 end = tr.spot_world_mm if tr.ok else tr.hit_mm + 60.0 * tr.reflected
@@ -132,8 +133,8 @@ class OpticsLog:
                 strips.append([laser.source_mm, far])
             colors.append(rgb)
         rec.log(f"{controller}/scene/beams", rr.LineStrips3D(strips, colors=colors, radii=0.05))
-        centres, rot = self.twin.patch_poses()
-        half = 0.5 * self.twin.sample.sample.patch_mm
+        centres, rot = twin.patch_poses()
+        half = 0.5 * twin.sample.sample.patch_mm
         quats = [_quat_xyzw(r) for r in rot]
         rec.log(f"{controller}/scene/patches",
                 rr.Boxes3D(centers=centres, half_sizes=[[half, half, 0.01]] * len(centres),

@@ -16,6 +16,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -131,12 +132,12 @@ class ScreenMap:
         corners = np.array([[-half_u_mm, -half_v_mm], [half_u_mm, -half_v_mm], [half_u_mm, half_v_mm],
                             [-half_u_mm, half_v_mm]])
         poly = self.to_px(corners)
-        mask = np.zeros((h, w), dtype=np.uint8)
+        mask: Any = np.zeros((h, w), dtype=np.uint8)
         cv2.fillConvexPoly(mask, np.round(poly).astype(np.int32), 1)
         if margin_px > 0:
             k = int(2 * np.ceil(margin_px) + 1)
             mask = cv2.erode(mask, np.ones((k, k), np.uint8))
-        return mask.astype(bool)
+        return np.asarray(mask, dtype=bool)
 
     def to_px(self, points_mm: NDArray[np.float64]) -> NDArray[np.float64]:
         """(n, 2) pixels of points (n, 2) on the board plane (mm, board frame)."""
