@@ -113,3 +113,13 @@ def test_sensitivities_equal_finite_differences_of_full_settles(magnet_model):
     moved = S.with_tensors(model, per_ma=S.LorentzMap(model)(dataclasses.replace(field, dx_mm=3.0 + 0.01)))
     fd = (_settled(moved, current, q)[nz] - q[nz]) / 0.01
     assert np.abs(analytic - fd).max() < 2e-2 * np.abs(fd).max()
+
+
+def test_the_first_mode_is_the_linear_meshs():
+    """Flat and unloaded, the corotational twin's first mode (the time response's information)
+    equals the independent linear frame mesh's (docs/physics.md: 30.76 Hz on the 1x8 beams)."""
+    from metatwin.twin.statics.linear_mesh import linear_first_frequency_hz
+
+    sample = get_sample("1x8-beams")
+    model = build_corot(sample, FieldSpec(), gravity=False)
+    assert S.first_mode_hz(model, np.zeros(model.n_dof)) == pytest.approx(linear_first_frequency_hz(sample), rel=0.01)

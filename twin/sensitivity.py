@@ -39,8 +39,8 @@ from metatwin.twin.statics import corot
 from metatwin.twin.statics.corot_solver import Assembler, CorotModel, element_loads
 from metatwin.twin.statics.superelement import GRAVITY_MM_MS2
 
-__all__ = ["LOAD_KEYS", "EquilibriumTangent", "LorentzMap", "current_loads", "lorentz_per_ma", "point_mass_fixed",
-           "tensor_gradients", "with_tensors"]
+__all__ = ["LOAD_KEYS", "EquilibriumTangent", "LorentzMap", "current_loads", "first_mode_hz", "lorentz_per_ma",
+           "point_mass_fixed", "tensor_gradients", "with_tensors"]
 
 F64 = NDArray[np.float64]
 
@@ -218,3 +218,17 @@ class EquilibriumTangent:
         if rhs.ndim == 1:
             return -self._lu.solve(rhs)
         return np.column_stack([-self._lu.solve(rhs[:, j]) for j in range(rhs.shape[1])])
+
+
+def first_mode_hz(model: CorotModel, q: F64, beam_current_ma: F64 | None = None) -> float:
+    """The lowest natural frequency (Hz) of ``model`` about its equilibrium ``q`` (under
+    ``beam_current_ma``, default none: the 0 V state), with the pieces' lumped mass: the first
+    mode the time response rings at (:func:`metatwin.twin.dynamics_corot.first_frequency_hz`).
+    Its dependence on the parameters differs from the statics': ~ h sqrt(E / rho) against the
+    shapes' B / (E h^3)."""
+    from metatwin.twin.dynamics_corot import first_frequency_hz, lumped_mass_mg
+
+    current = np.zeros(len(model.sample.beams)) if beam_current_ma is None else np.asarray(beam_current_ma)
+    asm = Assembler(model, element_loads(model, current))
+    _, _, k0 = asm.terms(np.asarray(q, dtype=float))
+    return first_frequency_hz(asm, k0, lumped_mass_mg(model))
