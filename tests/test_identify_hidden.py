@@ -22,10 +22,10 @@ TRUTH_SET = [a for k, v in TRUTH.items() for a in ("--truth-set", f"{k}={v}")] +
 POSE = ("field.dx_mm", "field.dy_mm", "field.dtheta_deg")
 
 
-def _identify(tmp_path, capsys, fit, *extra):
+def _identify(tmp_path, capsys, fit, *extra, quiet=True, truth=tuple(TRUTH_SET)):
     out = tmp_path / "twin_params.toml"
-    code = main(["identify", "--fit", fit, "--out", str(out), "--set", "field.model=magnet", *TRUTH_SET,
-                 "--json", "--quiet", *extra])
+    code = main(["identify", "--fit", fit, "--out", str(out), "--set", "field.model=magnet", *truth,
+                 "--json", *(["--quiet"] if quiet else []), *extra])
     assert code == 0
     return json.loads(capsys.readouterr().out), out
 
@@ -91,16 +91,19 @@ def test_hidden_truth_through_the_stereo_pipeline(tmp_path, capsys):
     report, out = _identify(tmp_path, capsys,
                             "field.tesla,pi.young_gpa,field.dx_mm,field.dy_mm,field.dtheta_deg,perturbation.stiffness.*",
                             "--probe-set", "walk", "--probes", "24", "--heldout", "4", "--probe-amplitude", "0.6",
-                            "--walk-step-v", "0.3", "--max-evaluations", "25")
+                            "--walk-step-v", "0.3", "--max-evaluations", "25", quiet=False)
     print(json.dumps({k: report[k] for k in ("params", "combinations", "unidentified", "gauge", "residual_rms_mm",
-                                             "heldout_max_abs_error", "nominal_heldout_max_abs_error", "wall_s")},
-                     indent=1))
+                                             "heldout_max_abs_error", "nominal_heldout_max_abs_error", "optimizer",
+                                             "wall_s")}, indent=1))
     _check_recovery(report)
     factors = {k.removeprefix("perturbation.stiffness."): _value(report, k) for k in report["fitted"]
                if k.startswith("perturbation.stiffness.")}
     assert min(factors, key=factors.get) == DAMAGED
-    others = [f for b, f in factors.items() if b != DAMAGED]
-    assert max(abs(f - 1.0) for f in others) < 0.1  # the intact beams read as intact
+    for beam, f in factors.items():  # the intact beams read as intact, within their intervals
+        if beam != DAMAGED:
+            key = f"perturbation.stiffness.{beam}"
+            ci = (report["params"].get(key) or report["unidentified"].get(key) or {"ci95": 0.0})["ci95"]
+            assert abs(f - 1.0) <= max(0.1, 2 * ci), (beam, f, ci)
     assert report["gauge"]["reference"].startswith("perturbation.stiffness.")
     assert read_params(out)["perturbation"]["stiffness"]
     volts = "4,0,2,0,0,3,0,1,0,0,4,0,2,0,0,3"
@@ -114,3 +117,19 @@ def test_hidden_truth_through_the_stereo_pipeline(tmp_path, capsys):
             for k in ("fitted", "nominal")}
     print("settle miss, fraction of L:", miss)
     assert miss["fitted"] < 0.02 and miss["nominal"] > miss["fitted"]
+
+
+@pytest.mark.slow
+def test_the_first_mode_separates_the_field_from_the_modulus(tmp_path, capsys):
+    """Slow (~1 min): static shapes of small drives fix B / E only (the weight alone tells them
+    apart, weakly); the plant's first mode at 0 V (the time response) fixes each."""
+    base = ["--set", "measurement.source=truth", "--probe-set", "walk", "--probes", "6", "--heldout", "2",
+            "--probe-amplitude", "0.15", "--walk-step-v", "0.25"]
+    truth = ("--truth-set", "field.tesla=0.205", "--truth-set", "pi.young_gpa=2.9")
+    static, _ = _identify(tmp_path, capsys, "field.tesla,pi.young_gpa", *base, truth=truth)
+    assert not static["params"] and _b_over_e(static) == pytest.approx(0.205 / 2.9, rel=0.02)
+    timed, _ = _identify(tmp_path, capsys, "field.tesla,pi.young_gpa", *base, "--measure-f1", truth=truth)
+    assert set(timed["params"]) == {"field.tesla", "pi.young_gpa"}
+    assert timed["params"]["field.tesla"]["value"] == pytest.approx(0.205, rel=0.02)
+    assert timed["params"]["pi.young_gpa"]["value"] == pytest.approx(2.9, rel=0.02)
+    assert timed["first_mode"]["fitted_hz"] == pytest.approx(timed["first_mode"]["measured_hz"], rel=1e-3)

@@ -54,6 +54,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resolution", action="append", default=[], metavar="KEY=VALUE",
                    help="what 'fixed' means for a key (fit units: relative for log keys)")
     p.add_argument("--max-evaluations", type=int, default=30, help="twin evaluations of the optimiser (default 30)")
+    p.add_argument("--f1-hz", type=float, default=None, metavar="HZ",
+                   help="the bench's measured first mode at 0 V (Hz): the time response's information")
+    p.add_argument("--f1-sigma-hz", type=float, default=0.1, help="its uncertainty, 1 sigma (Hz, default 0.1)")
+    p.add_argument("--measure-f1", action="store_true",
+                   help="twin/hil: measure the plant twin's own first mode at 0 V")
     p.add_argument("--fanout", default="serial", choices=("serial", "process", "ray"),
                    help="where finite-difference columns run (default serial)")
     p.add_argument("--workers", type=int, default=0, help="--fanout process/ray: workers (0: the cores)")
@@ -124,7 +129,8 @@ def _identify(args: argparse.Namespace) -> int:
     scn, tscn, truth = _scenarios(args)
     opts = IdentifyOptions(args.fit, args.backend, args.rig, args.from_folder, args.probe_set, args.probes,
                            args.heldout, args.walk_step_v, args.probe_amplitude, args.noise_mm, args.max_evaluations,
-                           res, args.fanout, args.workers, args.max_drives)
+                           res, args.fanout, args.workers, args.max_drives, args.f1_hz, args.f1_sigma_hz,
+                           args.measure_f1)
     result = identify(scn, opts, truth=tscn, truth_values=truth or None,
                       progress=None if args.quiet else sys.stderr)
     write_result(result, out)
@@ -158,6 +164,9 @@ def _lines(rep: dict[str, Any]) -> list[str]:
         for expr, c in rep["combinations"].items():
             ci = f"+- {100 * c['ci95']:.3g}%" if c["ci95_is"] == "relative" else f"+- {c['ci95']:.3g}"
             lines.append(f"  {expr} = {c['value']:.6g} {ci}")
+    more = rep["more_combinations"]
+    if more["count"]:
+        lines.append(f"  and {more['count']} fixed combinations of more than 4 of: {', '.join(more['keys'])}")
     loose = {k: u for k, u in rep["unidentified"].items() if k in rep["free"]}
     if loose:
         lines.append("fixed neither alone nor in a combination:")
@@ -166,6 +175,10 @@ def _lines(rep: dict[str, Any]) -> list[str]:
         lines.append(f"gauge: {rep['gauge']['reference']} = 1 ({rep['gauge']['why']})")
     for n in rep["notes"]:
         lines.append(f"note: {n}")
+    if "first_mode" in rep:
+        f = rep["first_mode"]
+        lines.append(f"first mode: measured {f['measured_hz']:.3f} Hz, fitted {f['fitted_hz']:.3f} Hz "
+                     f"(the start twin {f['start_hz']:.3f} Hz)")
     held, nom = rep["heldout_max_abs_error"], rep["nominal_heldout_max_abs_error"]
     if held is not None and math.isfinite(held):
         lines.append(f"held-out drives: max |e| {100 * held:.3f}% L fitted, {100 * nom:.3f}% L the start twin")

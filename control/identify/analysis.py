@@ -17,7 +17,9 @@ the data fix. A combination of log keys is a monomial ``prod p_j^e_j`` (``e`` no
 its key of smallest exponent, and rounded to halves where the rounded one is fixed as well: the
 scaling law's ``B / (E h^3)``; a key whose part in it is below ``PRUNE`` of the largest is left
 out where the combination stays fixed without it); with a lin key among them it is the linear form
-``sum e_j u_j``. A parameter in
+``sum e_j u_j``. A fixed combination of more than ``MAX_TERMS`` keys is counted, not spelt out
+(where many parameters are unidentified, the fixed directions among them are many and mixed, and
+no one of them says more than "these parameters together"). A parameter in
 no fixed combination is **free**.
 
 Eigenvalues below ``EIG_RTOL`` of the largest count as zero: an infinite variance along them
@@ -46,6 +48,8 @@ V_ATOL = 1e-9
 #: a key whose part in a combination (in resolution units) is below this fraction of the largest
 #: is left out of it where the combination stays fixed without it
 PRUNE = 0.05
+#: a fixed combination of more keys than this is counted in ``Identifiability.many``, not listed
+MAX_TERMS = 4
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,7 @@ class Combination:
 class Identifiability:
     """``sigma_mm`` the noise level used; ``ci95`` (p,) half-widths in fit units (inf where not
     fixed at all); ``identified`` (p,) bool; ``combinations``; ``free`` keys;
+    ``many``: fixed combinations of more than ``MAX_TERMS`` keys (not spelt out in a report);
     ``covariance`` (p, p) in fit units (the pseudo-inverse of the information: finite along
     what the data fix)."""
 
@@ -75,6 +80,7 @@ class Identifiability:
     combinations: tuple[Combination, ...]
     free: tuple[str, ...]
     covariance: F64
+    many: tuple[Combination, ...] = ()
 
 
 def _variance(info: F64, a: F64) -> float:
@@ -130,6 +136,7 @@ def analyse(jac_mm: F64, residual_mm: F64, keys: Sequence[FitKey], u: F64, noise
     i_idx, u_idx = np.flatnonzero(ident), np.flatnonzero(~ident)
     cov = np.linalg.pinv(info, rcond=EIG_RTOL, hermitian=True)
     combos: list[Combination] = []
+    many: list[Combination] = []
     free: list[str] = []
     if u_idx.size:
         f_uu = info[np.ix_(u_idx, u_idx)]
@@ -151,9 +158,12 @@ def analyse(jac_mm: F64, residual_mm: F64, keys: Sequence[FitKey], u: F64, noise
             e = np.where(keep, coef / coef[_lead(vec, coef)], 0.0)
             combo = _combination(e, u_idx, keys, by_key, u, schur, d, t)
             involved |= np.array([keys[int(j)].key in combo.exponents for j in u_idx])
-            combos.append(combo)
+            if len(combo.exponents) <= MAX_TERMS:
+                combos.append(combo)
+            else:  # a direction of many parameters at once: counted, not spelt out
+                many.append(combo)
         free = [keys[int(j)].key for j, inv in zip(u_idx, involved, strict=True) if not inv]
-    return Identifiability(math.sqrt(s2), dof, ci, ident, tuple(combos), tuple(free), cov)
+    return Identifiability(math.sqrt(s2), dof, ci, ident, tuple(combos), tuple(free), cov, tuple(many))
 
 
 def _lead(vec: F64, coef: F64) -> int:

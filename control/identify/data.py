@@ -3,7 +3,8 @@
 :class:`Drives` holds every measured evaluation: the volts applied (N, P), the node heights
 measured (N, K, mm, from the device's 0 V state) and which were valid, whether the device was
 reset to 0 V before it (``restart``: a run's controllers each start from 0 V), and which drives
-are held out of the fit (they come last; the fitted twin predicts them afterwards). The twin
+are held out of the fit (they come last; the fitted twin predicts them afterwards); and, where the
+time response was measured too, the first mode at the 0 V state. The twin
 settles them in the same order, each from the state the last one left (the device's load path:
 its shapes are not a function of the volts alone where the serpentines have several stable
 states, docs/physics.md).
@@ -30,7 +31,9 @@ F64 = NDArray[np.float64]
 @dataclass(frozen=True)
 class Drives:
     """Measured drives: ``volts_v`` (N, P), ``dz_mm`` (N, K), ``valid`` (N, K), ``restart`` (N,),
-    ``heldout`` (N,: the last ones), ``zero`` (``own`` or ``intact``) and a ``source`` line."""
+    ``heldout`` (N,: the last ones), ``zero`` (``own`` or ``intact``) and a ``source`` line; and,
+    where the time response was measured, the first mode at the 0 V state (``first_mode_hz``,
+    within ``first_mode_sigma_hz``, 1 sigma)."""
 
     volts_v: F64
     dz_mm: F64
@@ -39,6 +42,8 @@ class Drives:
     heldout: NDArray[np.bool_]
     zero: str = "own"
     source: str = ""
+    first_mode_hz: float | None = None
+    first_mode_sigma_hz: float = 0.1
 
     def __post_init__(self) -> None:
         n = len(self.volts_v)
@@ -53,6 +58,9 @@ class Drives:
             raise ConfigError("drives: the held-out drives must come after the fitted ones")
         if not np.any(~self.heldout):
             raise ConfigError("drives: nothing to fit (every drive is held out)")
+        if self.first_mode_hz is not None and not (self.first_mode_hz > 0 and self.first_mode_sigma_hz > 0):
+            raise ConfigError(f"--f1-hz and --f1-sigma-hz must be > 0, got {self.first_mode_hz!r} and "
+                              f"{self.first_mode_sigma_hz!r}")
 
     @property
     def n_fit(self) -> int:

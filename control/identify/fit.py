@@ -140,10 +140,16 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
         scale = setup_at(u).scale
         return np.asarray(state["pred"] * scale)
 
+    f1 = drives.first_mode_hz
+    f1_sigma = drives.first_mode_sigma_hz
+    f1_start = chain.first_mode(setup_at(u0)) if f1 is not None else math.nan
+
     def residual(u: F64) -> F64:
         r = ((heights(u) - y) / noise_mm)[ok]
         state["n"] += 1
         rms = float(np.sqrt(np.mean((r * noise_mm) ** 2)))
+        if f1 is not None:  # the first mode, in units of its own uncertainty
+            r = np.r_[r, (chain.first_mode(setup_at(u)) - f1) / f1_sigma]
         if progress is not None:
             print(f"[identify] evaluation {state['n']}: RMS residual {1e3 * rms:.3g} um "
                   f"({time.perf_counter() - t0:.1f} s)", file=progress, flush=True)
@@ -157,7 +163,10 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
         jac = chain.jacobian(keys) * setup_at(u).scale
         if scale_j is not None:
             jac[:, :, scale_j] = h
-        return np.asarray(jac[ok] / noise_mm)
+        rows = jac[ok] / noise_mm
+        if f1 is not None:
+            rows = np.vstack([rows, chain.first_mode_gradient(setup_at(u), keys)[None, :] / f1_sigma])
+        return np.asarray(rows)
 
     def solve(u_start: F64, budget: int) -> tuple[F64, dict[str, Any]]:
         n_before = state["n"]
@@ -178,7 +187,7 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     while True:
         cont = heights(u)
         on_path = chain.predict(setup_at(u), n_all, follow="path") * setup_at(u).scale
-        state["u"], state["pred"] = u.copy(), on_path[:n_fit] / setup_at(u).scale
+        state["u"] = None  # (the next trial goes on from the path's states)
         moved = float(np.max(np.abs(on_path[:n_fit] - cont)[ok]))
         branch_moves.append(moved)
         budget = max_evaluations - state["n"]
@@ -212,7 +221,15 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     if scale_j is not None:
         jac[:, :, scale_j] = pred
     a_keys = [keys[j] for j in analysed]
-    ana = analyse(jac[ok][:, analysed], r_mm, a_keys, u[analysed], noise_mm)
+    rows, resid = jac[ok][:, analysed], r_mm
+    first_mode: dict[str, Any] = {}
+    if f1 is not None:  # the first mode's row, weighted as a height of the noise floor's weight
+        w = noise_mm / f1_sigma
+        f_fit = chain.first_mode(fitted)
+        rows = np.vstack([rows, w * chain.first_mode_gradient(fitted, keys)[None, analysed]])
+        resid = np.r_[resid, w * (f_fit - f1)]
+        first_mode = {"measured_hz": f1, "sigma_hz": f1_sigma, "fitted_hz": f_fit, "start_hz": f1_start}
+    ana = analyse(rows, resid, a_keys, u[analysed], noise_mm)
     rms = float(np.sqrt(np.mean(r_mm**2)))
     held = _errors(on_path[n_fit:], drives, held_rows, length) if held_rows.any() else (math.nan, math.nan)
 
@@ -237,6 +254,8 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     report: dict[str, Any] = {
         "sample": start.sample.name, "model": start.sim.model, "source": drives.source,
         "fit": [k.key for k in keys], "params": params, "combinations": combos,
+        "more_combinations": {"count": len(ana.many),
+                              "keys": sorted({k for c in ana.many for k in c.exponents})},
         "unidentified": unidentified, "free": list(ana.free), "gauge": gauge,
         "fitted": values,
         "residual_rms_mm": rms, "sigma_mm": ana.sigma_mm, "noise_mm": noise_mm,
@@ -248,6 +267,8 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
         "settles": chain.settles, "builds": chain.twin.builds, "wall_s": time.perf_counter() - t0,
         "notes": notes,
     }
+    if first_mode:
+        report["first_mode"] = first_mode
     if truth:
         report["truth"] = dict(truth)
     ident_keys = tuple(params)

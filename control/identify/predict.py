@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from metatwin.control.identify.data import Drives
 from metatwin.control.identify.fanout import Mapper
 from metatwin.control.identify.keys import FitKey, TwinSetup, nominal_value, with_values
-from metatwin.core.errors import DeviceError
+from metatwin.core.errors import ConfigError, DeviceError
 from metatwin.core.network import build_network
 from metatwin.twin.statics.stiffness import beam_factors
 
@@ -342,3 +342,32 @@ class TwinChain:
         if self.intact is not None and self.q0_intact is not None:
             zero = _heights(self.intact.model(self._setup.intact()), self.q0_intact)
         return np.array([_heights(model, q) for q in self.states[:n] if q is not None]) - zero[None, :]
+
+    # ----- the time response's first mode --------------------------------------------------
+    def first_mode(self, setup: TwinSetup) -> float:
+        """The first mode (Hz) at the 0 V state of the last prediction (made at ``setup``)."""
+        from metatwin.twin.sensitivity import first_mode_hz
+
+        if not self.twin.corot:
+            raise ConfigError("--f1-hz: the first mode is fitted on the corotational model (sim.model = corot)")
+        assert self.q0 is not None
+        return first_mode_hz(self.twin.model(setup), self.q0)
+
+    def first_mode_gradient(self, setup: TwinSetup, keys: Sequence[FitKey]) -> F64:
+        """(p,) derivatives of :meth:`first_mode` in the keys' fit units, by finite differences (a
+        model at each perturbed value, its 0 V state settled from the current one)."""
+        from metatwin.twin.sensitivity import first_mode_hz
+
+        f0 = self.first_mode(setup)
+        out = np.zeros(len(keys))
+        assert self.q0 is not None
+        for j, key in enumerate(keys):
+            if key.kind == "measurement":
+                continue
+            h = FD_STEP[key.scale]
+            moved = with_values(setup, {key.key: key.from_fit(key.to_fit(nominal_value(setup, key)) + h)})
+            model = build_model(moved) if key.kind == "rebuild" else self.twin.model(moved)
+            q0 = _settle(moved, model, np.zeros(self.currents.shape[1]), self.q0)
+            out[j] = (first_mode_hz(model, q0) - f0) / h
+        self.twin.model(setup)  # (back to the setup's own model)
+        return out

@@ -9,6 +9,7 @@ the twin and HIL backends the plant may be another twin (``truth``: the scenario
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import math
 import sys
@@ -50,6 +51,9 @@ class IdentifyOptions:
     fanout: str = "serial"
     workers: int = 0
     max_drives: int = 40
+    f1_hz: float | None = None
+    f1_sigma_hz: float = 0.1
+    measure_f1: bool = False
 
 
 def start_setup(scn: Scenario) -> TwinSetup:
@@ -102,7 +106,23 @@ def acquire(scn: Scenario, opts: IdentifyOptions, truth: Scenario | None = None,
         twin = twin_of(opened)
         donor = None if twin is None else (
             TwinSetup(twin.sample, twin.field_spec, twin.perturbation, twin.sim), twin.reduced)
+        if opts.measure_f1:
+            drives = dataclasses.replace(drives, first_mode_hz=_plant_first_mode(twin, opts),
+                                         first_mode_sigma_hz=opts.f1_sigma_hz)
         return drives, donor
+
+
+def _plant_first_mode(twin: Any, opts: IdentifyOptions) -> float:
+    """The plant twin's first mode (Hz) at its 0 V state: what a ring-down of the bench gives."""
+    if twin is None:
+        raise ConfigError("--measure-f1: only a twin plant (--backend twin or hil) has a first mode to compute; "
+                          "give the bench's with --f1-hz")
+    if twin.sim.model != "corot":
+        raise ConfigError("--measure-f1: the first mode is computed on the corotational model (sim.model = corot)")
+    from metatwin.twin.sensitivity import first_mode_hz
+
+    twin.reset()
+    return first_mode_hz(twin.reduced, twin.snapshot().q)
 
 
 class _ProbeProgress:
@@ -122,6 +142,8 @@ def identify(scn: Scenario, opts: IdentifyOptions, *, truth: Scenario | None = N
     start = start_setup(scn)
     keys = parse_fit(opts.fit, start.sample, start.perturbation.cut, opts.resolution)
     drives, donor = acquire(scn, opts, truth, progress)
+    if opts.f1_hz is not None:
+        drives = dataclasses.replace(drives, first_mode_hz=opts.f1_hz, first_mode_sigma_hz=opts.f1_sigma_hz)
     with get_mapper(opts.fanout, opts.workers) as mapper:
         result = fit_twin(start, keys, drives, noise_mm=opts.noise_mm, max_evaluations=opts.max_evaluations,
                           mapper=mapper, progress=progress, truth=truth_values, donor=donor)
@@ -176,6 +198,9 @@ def header_lines(result: FitResult) -> list[str]:
         lines.append("not fixed on their own; the data fix these combinations (the values below meet them):")
         lines += [f"  {expr} = {c['value']:.6g} +- {100 * c['ci95']:.3g}%" if c["ci95_is"] == "relative" else
                   f"  {expr} = {c['value']:.6g} +- {c['ci95']:.3g}" for expr, c in rep["combinations"].items()]
+    more = rep["more_combinations"]
+    if more["count"]:
+        lines.append(f"  and {more['count']} fixed combinations of more than 4 of: {', '.join(more['keys'])}")
     loose = {k: u for k, u in rep["unidentified"].items() if k in rep["free"]}
     if loose:
         lines.append("fixed neither alone nor in a combination (their own 95% half-widths; infinite ones left out):")
