@@ -102,15 +102,26 @@ def test_patch_is_rigid_and_posed_by_the_node_frame(twin) -> None:  # type: igno
     assert np.allclose(centres, xyz + 0.00405 * rot[:, :, 2])  # the gold face: 3.75 um of PI and 0.3 um of gold
 
 
-def test_spots_found_in_the_top_camera_image(twin) -> None:  # type: ignore[no-untyped-def]
+def test_spots_found_in_the_top_camera_image(twin, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """The top camera's rendered frames: the spots found per colour, mapped by the board laid on the
-    screen, lie within a tenth of the beam radius of the traced ones, apart and overlapping."""
+    screen, lie within a tenth of the beam radius of the traced ones, apart and overlapping. On the
+    rig the same reader runs on a camera: here a folder of these images replayed by MonoCamera (the
+    board's still frames, then the spots) with the intrinsics from a file, the operator asked for
+    the board and the lasers."""
+    import os
+
+    import cv2
+
+    from metatwin.control.optics import run as optics_run
+    from metatwin.control.optics.screen import save_intrinsics
     from metatwin.twin.render import ideal_intrinsics
 
-    cfg = twin.scenario.optics
+    scn = twin.scenario
+    cfg = scn.optics
     spec = cfg.top_camera.spec()
-    smap = screen_map_from_board(twin.optics.capture_board(), Intrinsics(ideal_intrinsics(spec), np.zeros(5),
-                                                                          spec.image_size), cfg.screen.board())
+    intr = Intrinsics(ideal_intrinsics(spec), np.zeros(5), spec.image_size)
+    board_image = twin.optics.capture_board()
+    smap = screen_map_from_board(board_image, intr, cfg.screen.board())
     assert smap.rms_px < 0.3
     roi = smap.region(cfg.screen.width_mm / 2, cfg.screen.height_mm / 2)
     colors = [b.color for b in cfg.lasers]
@@ -123,6 +134,29 @@ def test_spots_found_in_the_top_camera_image(twin) -> None:  # type: ignore[no-u
         spots = detect_spots(frame.image, colors, roi)
         mm = smap.to_mm(np.array([s.centre_px for s in spots]))
         assert np.all(np.abs(mm - frame.truth_spots_mm) < cfg.radius_mm / 10), (mm, frame.truth_spots_mm)
+    # the rig's path: the same images through a camera, the screen's plane from the board it shows
+    cv2.imwrite(str(tmp_path / "000_board.png"), cv2.cvtColor(board_image, cv2.COLOR_RGB2BGR))
+    for k in range(1, optics_run.BOARD_FRAMES):  # the still board, as many frames as the run averages
+        os.link(tmp_path / "000_board.png", tmp_path / f"{k:03d}_board.png")
+    cv2.imwrite(str(tmp_path / "100_spots.png"), cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR))
+    save_intrinsics(tmp_path / "top.yml", intr)
+    rig_cfg = dataclasses.replace(cfg, top_camera=dataclasses.replace(cfg.top_camera, index=str(tmp_path),
+                                                                      calibration=str(tmp_path / "top.yml")))
+    asked: list[str] = []
+
+    class Log:
+        def text(self, message: str) -> None:
+            asked.append(message)
+
+    reader, rig_map, close = optics_run._spot_reader(scn, rig_cfg, None, Log(), asked.append)  # type: ignore[arg-type]
+    try:
+        reading = reader.read()
+    finally:
+        close()
+    assert any("checkerboard" in a for a in asked) and any("lasers on" in a for a in asked)
+    assert rig_map is not None and rig_map.rms_px < 0.3
+    assert reading.truth_mm is None and np.all(reading.found)
+    assert np.all(np.abs(reading.spots_mm - frame.truth_spots_mm) < cfg.radius_mm / 10)
     # overlapping spots: each colour's light adds in its own channel, so neither spot hides the other
     over = dataclasses.replace(twin.optics.bench, lasers=(twin.optics.bench.lasers[0],
                                                           dataclasses.replace(twin.optics.bench.lasers[0],
@@ -199,3 +233,4 @@ def test_patch_stiffness_is_rigid_enough() -> None:
         patches.PATCH_STIFFNESS = saved
     assert np.max(np.abs(out[0][0] - out[1][0])) < 1e-4
     assert np.max(np.abs(out[0][1] - out[1][1])) < 1e-4
+
