@@ -129,7 +129,9 @@ def test_kill_9_of_the_driver_then_resume_loses_and_repeats_nothing(smoke_local,
     psutil = pytest.importorskip("psutil")
     _, res, _ = smoke_local
     out = tmp_path / "killed"
-    env = {**os.environ, "MUJOCO_GL": "egl"}
+    scratch = tmp_path / "scratch"
+    scratch.mkdir()
+    env = {**os.environ, "MUJOCO_GL": "egl", "TMPDIR": str(scratch)}
     proc = subprocess.Popen([sys.executable, "-m", "metatwin.control.cli", "sweep", str(SMOKE), "--out", str(out),
                              "--workers", "1", "--quiet"], env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -148,6 +150,7 @@ def test_kill_9_of_the_driver_then_resume_loses_and_repeats_nothing(smoke_local,
     # the orphaned worker notices and exits: nothing keeps running a case nobody will write
     _, alive = psutil.wait_procs(children, timeout=30)
     assert not alive, alive
+    assert not list(scratch.glob("metatwin-case-*"))  # and removes its case's scratch folder
     before = parts(out)
     assert len(before) >= 2
     again = sweep_json(SMOKE, "--out", out, "--resume")

@@ -38,7 +38,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any
 
-from metatwin.control.sweep.worker import CaseResult, CaseTask, one_line, run_case
+from metatwin.control.sweep.worker import CaseResult, CaseTask, current_scratch, one_line, run_case
 from metatwin.core.errors import ConfigError
 
 __all__ = ["ENGINES", "Outcome", "run_local", "run_ray", "thread_env"]
@@ -79,6 +79,9 @@ def _init_worker(parent_pid: int, env: dict[str, str]) -> None:
         while True:
             time.sleep(0.5)
             if os.getppid() != parent_pid:
+                scratch = current_scratch()
+                if scratch is not None:
+                    shutil.rmtree(scratch, ignore_errors=True)
                 os._exit(1)
 
     threading.Thread(target=watch, name="metatwin-sweep-orphan-watch", daemon=True).start()

@@ -27,7 +27,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CaseResult", "CaseTask", "one_line", "run_case"]
+__all__ = ["CaseResult", "CaseTask", "current_scratch", "one_line", "run_case"]
+
+_scratch: list[Path] = []  # the scratch folder of the case this process runs now
+
+
+def current_scratch() -> Path | None:
+    """The scratch folder of the case running in this process (None between cases)."""
+    return _scratch[-1] if _scratch else None
 
 
 @dataclass(frozen=True)
@@ -82,6 +89,7 @@ def run_case(task: CaseTask) -> CaseResult:
     """Run one case (see the module doc); never raises for an error of the case itself."""
     t0 = time.perf_counter()
     scratch = Path(tempfile.mkdtemp(prefix=f"metatwin-case-{task.id}-{os.getpid()}-"))
+    _scratch.append(scratch)
     run_dir = scratch / "run"
     status, error, metrics = "failed", None, None
     try:
@@ -106,4 +114,5 @@ def run_case(task: CaseTask) -> CaseResult:
         return CaseResult(task.id, status, error, metrics, time.perf_counter() - t0, socket.gethostname(),
                           os.getpid(), _version(), files)
     finally:
+        _scratch.remove(scratch)
         shutil.rmtree(scratch, ignore_errors=True)
