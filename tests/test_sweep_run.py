@@ -104,7 +104,7 @@ def test_one_case_on_a_local_ray_gives_the_local_numbers(smoke_local, tmp_path, 
     shutil.copytree(out, copy)
     (copy / "results.parquet" / "c0002.parquet").unlink()
     shutil.rmtree(copy / "cases" / "c0002")
-    result = run_sweep(load_sweep(SMOKE), copy, engine="ray", workers=1, resume=True, progress=None)
+    result = run_sweep(load_sweep(SMOKE), copy, engine="ray", workers=2, resume=True, progress=None)  # 2 CPUs
     assert (result.ran, result.skipped, result.failed) == (1, 3, 0)
     assert result.rows["c0002"]["engine"] == "ray"
     entries = {c["id"]: c for c in case_entries(result)}
