@@ -48,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--walk-step-v", type=float, default=0.2, help="walk: step of each port (V, RMS)")
     p.add_argument("--probe-amplitude", type=float, default=1.0,
                    help="random probes this fraction of the way from mid-range to the whole range (default 1)")
+    p.add_argument("--frames", type=int, default=1,
+                   help="frames measured and averaged a probe (the cameras' noise / sqrt(N); default 1)")
     p.add_argument("--max-drives", type=int, default=40, help="--from: evaluations used at most (default 40)")
     p.add_argument("--noise-mm", type=float, default=0.01,
                    help="the measurement's noise floor for the intervals (mm, default 0.01)")
@@ -130,7 +132,7 @@ def _identify(args: argparse.Namespace) -> int:
     opts = IdentifyOptions(args.fit, args.backend, args.rig, args.from_folder, args.probe_set, args.probes,
                            args.heldout, args.walk_step_v, args.probe_amplitude, args.noise_mm, args.max_evaluations,
                            res, args.fanout, args.workers, args.max_drives, args.f1_hz, args.f1_sigma_hz,
-                           args.measure_f1)
+                           args.measure_f1, args.frames)
     result = identify(scn, opts, truth=tscn, truth_values=truth or None,
                       progress=None if args.quiet else sys.stderr)
     write_result(result, out)

@@ -6,9 +6,12 @@ over the whole drive range (combined drives: the large deflections whose stiffen
 information beyond the linear response), or ``sweep``, its single-port sweeps; or ``walk``, a
 random walk of small steps from a random probe (each measured; every settle on the bench and on
 the twin is a small change from the last, so it is cheap: ~0.1 s on the 4x4 twin against 1-3 s
-for a jump across the range). The held-out drives follow the fitted ones: random probes of their
-own (``amplitude`` scales the random probes towards mid-range). The device is reset to 0 V first
-and measured against its own 0 V state (the stereo pipeline's flat frame is taken there).
+for a jump across the range; and a jump across the range can pass the serpentines' bifurcations,
+where the stable state reached depends on the finest details of the path, the device's as the
+twin's). The held-out drives follow the fitted ones: random probes of their own, or the walk's
+last steps (``amplitude`` scales the random probes towards mid-range). The device is reset to 0 V first
+and measured against its own 0 V state (the stereo pipeline's flat frame is taken there); each
+probe may be measured on several frames and averaged (:func:`averaged`).
 
 **A run folder** (:func:`run_folder_drives`): every evaluation a run measured is in its
 recording (``<controller>/drive/volts``, the volts applied, and ``<controller>/shape/measured``,
@@ -31,9 +34,11 @@ from metatwin.control.coupling import lsq_probes, sweep_probes
 from metatwin.control.evaluate import MeasuredPlant
 from metatwin.control.feasible import FeasibleSet
 from metatwin.control.identify.data import Drives
+from metatwin.control.measurement import Measure, Reading
+from metatwin.core.backend import Backend, Frame
 from metatwin.core.errors import ConfigError
 
-__all__ = ["PROBE_SETS", "measure_drives", "probe_volts", "run_folder_drives"]
+__all__ = ["PROBE_SETS", "averaged", "measure_drives", "probe_volts", "run_folder_drives"]
 
 F64 = NDArray[np.float64]
 PROBE_SETS = ("lsq", "sweep", "walk")
@@ -68,9 +73,28 @@ def probe_volts(feasible: FeasibleSet, probe_set: str, n_fit: int, n_heldout: in
         if not walk_step_v > 0:
             raise ConfigError(f"--walk-step-v must be > 0, got {walk_step_v!r}")
         drives = random(1)
-        for _ in range(n_fit - 1):
+        for _ in range(n_fit + n_heldout - 1):
             drives.append(feasible.project(drives[-1] + rng.normal(0.0, walk_step_v, feasible.n_ports)))
+        return drives[:n_fit], drives[n_fit:]  # (the walk's last steps held out: no jump across the range)
     return drives, random(n_heldout)
+
+
+def averaged(measure: Measure, backend: Backend, frames: int) -> Measure:
+    """``measure`` over ``frames`` frames of the same state (the one given and ``frames - 1``
+    captured after it), averaged where every one found the node: the cameras' noise over
+    sqrt(frames)."""
+    if frames < 1:
+        raise ConfigError(f"--frames must be >= 1, got {frames}")
+    if frames == 1:
+        return measure
+
+    def _measure(frame: Frame) -> Reading:
+        reads = [measure(frame)] + [measure(backend.capture()) for _ in range(frames - 1)]
+        valid = np.all([np.asarray(r.valid, dtype=bool) for r in reads], axis=0)
+        dz = np.mean([np.asarray(r.dz_mm, dtype=float) for r in reads], axis=0)
+        return Reading(np.where(valid, dz, np.nan), valid)
+
+    return _measure
 
 
 def measure_drives(plant: MeasuredPlant, fit_v: list[F64], heldout_v: list[F64], source: str) -> Drives:

@@ -134,7 +134,7 @@ def analyse(jac_mm: F64, residual_mm: F64, keys: Sequence[FitKey], u: F64, noise
     ci = np.array([t * math.sqrt(_variance(info, np.eye(p)[j])) for j in range(p)])
     ident = ci <= res
     i_idx, u_idx = np.flatnonzero(ident), np.flatnonzero(~ident)
-    cov = np.linalg.pinv(info, rcond=EIG_RTOL, hermitian=True)
+    cov = np.asarray(np.linalg.pinv(info, rcond=EIG_RTOL, hermitian=True), dtype=np.float64)
     combos: list[Combination] = []
     many: list[Combination] = []
     free: list[str] = []

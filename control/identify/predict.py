@@ -29,6 +29,7 @@ from metatwin.control.identify.fanout import Mapper
 from metatwin.control.identify.keys import FitKey, TwinSetup, nominal_value, with_values
 from metatwin.core.errors import ConfigError, DeviceError
 from metatwin.core.network import build_network
+from metatwin.twin.statics.solver import TangentCache
 from metatwin.twin.statics.stiffness import beam_factors
 
 __all__ = ["FD_STEP", "ParametricTwin", "TwinChain", "build_model"]
@@ -149,10 +150,10 @@ def _heights(model: Any, q: F64) -> F64:
 SETTLE_STATS: dict[str, int] = {}
 
 
-def _settle(setup: TwinSetup, model: Any, current: F64, q0: F64 | None) -> F64:
+def _settle(setup: TwinSetup, model: Any, current: F64, q0: F64 | None, cache: TangentCache | None = None) -> F64:
     mech = setup.sim.mechanics
     try:
-        res = mech.settle(model, current, q0, tol_mm=setup.sim.tol_mm, cache=None)
+        res = mech.settle(model, current, q0, tol_mm=setup.sim.tol_mm, cache=cache)
     except DeviceError:
         if q0 is None:
             raise
@@ -227,7 +228,9 @@ class TwinChain:
         where the path from 0 V may snap through on its way; the fit checks its end on the path)."""
         model = self.twin.model(setup)
         none = np.zeros(self.currents.shape[1])
-        self.q0 = _settle(setup, model, none, self.q0)
+        # along the path, each settle hands its last tangent to the next, as the twin backend's do
+        cache = TangentCache() if follow == "path" else None
+        self.q0 = _settle(setup, model, none, self.q0, cache)
         zero = _heights(model, self.q0)
         if self.intact is not None:
             intact = setup.intact()
@@ -239,7 +242,7 @@ class TwinChain:
         for i in range(n):
             own = self.states[i] if follow == "parameters" else None
             q = _settle(setup, model, self.currents[i], own if own is not None else
-                        self.q0 if self.drives.restart[i] else prev)
+                        self.q0 if self.drives.restart[i] else prev, cache)
             self.states[i] = q
             self.settles += 1
             prev = q

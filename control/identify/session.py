@@ -20,7 +20,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from metatwin.control.identify.acquire import measure_drives, probe_volts, run_folder_drives
+from metatwin.control.identify.acquire import averaged, measure_drives, probe_volts, run_folder_drives
 from metatwin.control.identify.data import Drives
 from metatwin.control.identify.fanout import get_mapper
 from metatwin.control.identify.fit import FitResult, fit_twin
@@ -54,6 +54,7 @@ class IdentifyOptions:
     f1_hz: float | None = None
     f1_sigma_hz: float = 0.1
     measure_f1: bool = False
+    frames: int = 1
 
 
 def start_setup(scn: Scenario) -> TwinSetup:
@@ -97,12 +98,13 @@ def acquire(scn: Scenario, opts: IdentifyOptions, truth: Scenario | None = None,
         # the twin's truth needs no pictures: its frames skip the render
         plant = TruthOnly(opened) if opts.backend == "twin" and scn.measurement.source == "truth" else opened
         cal = calibration_for(plant_scn, opts.backend, Path(tmp)) if scn.measurement.source == "vision" else None
-        measure = make_measure(scn.measurement.source, plant_scn, plant, cal)
+        measure = averaged(make_measure(scn.measurement.source, plant_scn, plant, cal), plant, opts.frames)
         mp = MeasuredPlant(plant, measure, feasible, np.zeros(sample.n_nodes), sample.length_mm, name="identify",
                            sink=_ProbeProgress(progress))
         drives = measure_drives(mp, fit_v, held_v,
                                 f"{len(fit_v)} + {len(held_v)} {opts.probe_set} probes on {opts.backend} "
-                                f"({scn.measurement.source} measurement)")
+                                f"({scn.measurement.source} measurement, {opts.frames} frame"
+                                f"{'s' if opts.frames > 1 else ''} a probe)")
         twin = twin_of(opened)
         donor = None if twin is None else (
             TwinSetup(twin.sample, twin.field_spec, twin.perturbation, twin.sim), twin.reduced)
