@@ -215,7 +215,7 @@ def load_scenario(path: str | Path, overrides: dict[str, str] | None = None) -> 
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{src}: not valid TOML ({exc})") from None
     source = str(src)
-    given = (overrides or {}).get("params")
+    given = None if overrides is None or "params" not in overrides else str(literal(overrides["params"]))
     if given is not None or (src.suffix != ".json" and isinstance(raw.get("params"), str) and raw["params"]):
         from metatwin.control.identify.paramfile import merge_params
 

@@ -190,3 +190,15 @@ def test_the_twin_commands_take_the_parameter_file_under_their_set(tmp_path, cap
                  "--json"]) == 0
     beams = {b["name"]: b for b in json.loads(capsys.readouterr().out)["beams"]}
     assert beams["col0.1"]["open"] and not beams["row1.2"]["open"]
+
+
+def test_a_sweep_takes_the_parameter_file_in_every_case(tmp_path):
+    """``metatwin sweep --params FILE`` is ``--set params=FILE`` (a TOML string) on every case."""
+    from metatwin.control.sweep.cases import build_cases
+    from metatwin.control.sweep.spec import load_sweep
+
+    params = write_params(tmp_path / "p.toml", {"pi": {"young_gpa": 2.9}, "perturbation": {"stiffness": {"row1.2": 0.6}}})
+    spec = load_sweep(ROOT / "scenarios" / "sweeps" / "smoke.toml", {"params": json.dumps(str(params))})
+    for case in build_cases(spec, tmp_path / "sweep"):
+        assert case.scenario.sample_spec().pi.young_gpa == 2.9 and case.scenario.params == str(params)
+        assert case.scenario.perturbation.stiffness == ("row1.2:0.6",)

@@ -31,6 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a scenario key in every case (repeatable)")
+    p.add_argument("--params", default=None, metavar="FILE",
+                   help="a fitted twin's parameter file (metatwin identify) under every case's keys")
     p.set_defaults(func=_sweep)
 
 
@@ -43,7 +45,10 @@ def _sweep(args: argparse.Namespace) -> int:
     from metatwin.control.sweep.spec import load_sweep
     from metatwin.core.overrides import parse_assignments
 
-    spec = load_sweep(args.sweep, parse_assignments(args.set))
+    sets = parse_assignments(args.set)
+    if args.params is not None:  # every case's scenario merges it (metatwin.control.scenario)
+        sets["params"] = json.dumps(str(Path(args.params).resolve()))
+    spec = load_sweep(args.sweep, sets)
     out = Path(args.out) if args.out else Path("runs") / f"sweep-{spec.name}"
     res = run_sweep(spec, out, engine=args.engine, workers=args.workers, address=args.address,
                     resume=args.resume, progress=None if args.quiet else sys.stderr)
