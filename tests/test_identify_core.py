@@ -197,7 +197,8 @@ def test_a_sweep_takes_the_parameter_file_in_every_case(tmp_path):
     from metatwin.control.sweep.cases import build_cases
     from metatwin.control.sweep.spec import load_sweep
 
-    params = write_params(tmp_path / "p.toml", {"pi": {"young_gpa": 2.9}, "perturbation": {"stiffness": {"row1.2": 0.6}}})
+    params = write_params(tmp_path / "p.toml", {"pi": {"young_gpa": 2.9},
+                                                "perturbation": {"stiffness": {"row1.2": 0.6}}})
     spec = load_sweep(ROOT / "scenarios" / "sweeps" / "smoke.toml", {"params": json.dumps(str(params))})
     for case in build_cases(spec, tmp_path / "sweep"):
         assert case.scenario.sample_spec().pi.young_gpa == 2.9 and case.scenario.params == str(params)
