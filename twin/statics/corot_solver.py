@@ -485,6 +485,17 @@ def _jump(asm: Assembler, r0: NDArray[np.float64], lam: float, q: NDArray[np.flo
 FLAT_FIRST_STEP = 0.25
 
 
+def _cached(end: _Point) -> dict[str, NDArray[np.float64]]:
+    """What a :class:`TangentCache` keeps of a solve's end point besides its LDL': the piece
+    stresses and deformation Jacobians the next predictor needs, and the tangent's CSC data on
+    the model's pattern (``tangent``: the clocked motion linearises about it,
+    :mod:`metatwin.twin.dynamics_linearised`)."""
+    extra = {"sig": end.sig, "jac": end.jac}
+    if end.hmat is not None:
+        extra["tangent"] = end.hmat.data
+    return extra  # type: ignore[return-value]
+
+
 def solve_static(
     red: CorotModel,
     beam_current_ma: NDArray[np.float64],
@@ -524,7 +535,7 @@ def solve_static(
         known = _Point(start, cache.extra["sig"], cache.lu, cache.extra["jac"], 0, np.inf, np.inf)
     end, used, snapped = _follow(asm, start, red.node_dof.ravel(), tol_mm, max_iter, first, known)
     if cache is not None and end.jac is not None:
-        cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), {"sig": end.sig, "jac": end.jac}
+        cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), _cached(end)
     return StaticResult(end.q, used, end.step, end.residual, "snap" if snapped else "path")
 
 
@@ -543,5 +554,5 @@ def relax_step(red: CorotModel, beam_current_ma: NDArray[np.float64], q0: NDArra
     q = np.array(q0, dtype=float)
     end, used = _jump(asm, asm.gradient(q), 1.0, q, red.node_dof.ravel(), tol_mm, RELAX_ITER)
     if cache is not None and end.jac is not None:
-        cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), {"sig": end.sig, "jac": end.jac}
+        cache.lu, cache.q, cache.extra = end.lu, end.q.copy(), _cached(end)
     return StaticResult(end.q, used, end.step, end.residual, "descent")
