@@ -84,7 +84,7 @@ class TwinBackend:
         self.last = SettleStats()
         self._model: mujoco.MjModel | None = None
         self._renderer: object | None = None
-        self._motion: Any = None  # a dynamics_corot.Motion while the twin runs on a clock
+        self._motion: Any = None  # a LinearisedMotion or dynamics_corot.Motion while the twin runs on a clock
         self.optics: Any = None  # a metatwin.twin.optics.TwinOptics once attach_optics is called
 
     # ----- Backend contract ---------------------------------------------------------------------
@@ -132,18 +132,26 @@ class TwinBackend:
     def apply_timed(self, volts: NDArray[np.float64]) -> NDArray[np.float64]:
         """Switch the volts now, on the twin's clock: checked as :meth:`apply`; the static
         equilibrium under them is settled (:meth:`static_dz_mm`), and the sample moves towards
-        it from where it is, with the velocity it has, as :meth:`advance` lets device time pass
-        (:class:`~metatwin.twin.dynamics_corot.Motion`: the corotational Newmark integrator).
+        it from where it is, with the velocity it has, as :meth:`advance` lets device time pass:
+        by ``sim.motion`` (``linearised``, the default: the dynamics linearised about that
+        equilibrium, :class:`~metatwin.twin.dynamics_linearised.LinearisedMotion`; ``newmark``:
+        the nonlinear corotational Newmark integrator, :class:`~metatwin.twin.dynamics_corot.Motion`).
         Needs the corotational model; :meth:`apply` and :meth:`reset` stop the clock."""
         from metatwin.twin.dynamics_corot import Motion
+        from metatwin.twin.dynamics_linearised import LinearisedMotion
 
         if self.sim.model != "corot":
             raise ConfigError(f"the twin's clocked motion needs sim.model = 'corot', got {self.sim.model!r}")
         v = check_limits(volts, self.limits_, self.network.current_matrix, self.n_ports)
         if self._motion is None:
-            self._motion = Motion(self.reduced, self._q, dt_ms=self.sim.motion_dt_ms)
+            self._motion = (LinearisedMotion(self.reduced, self._q, dt_ms=self.sim.linear_dt_ms)
+                            if self.sim.motion == "linearised" else Motion(self.reduced, self._q,
+                                                                           dt_ms=self.sim.motion_dt_ms))
         self.settle(v)
-        self._motion.switch(self._current)
+        if isinstance(self._motion, LinearisedMotion):
+            self._motion.switch(self._current, self._q, self._tangent)  # (the settle's tangent: no assembly)
+        else:
+            self._motion.switch(self._current)
         return v
 
     def advance(self, dt_ms: float) -> None:

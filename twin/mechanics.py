@@ -34,10 +34,12 @@ from metatwin.twin.statics.stiffness import beam_factors, scale_corot, scale_sup
 if TYPE_CHECKING:
     from metatwin.twin.dynamics import Damping, Response
 
-__all__ = ["LOAD_PATHS", "Mechanics", "SimSpec", "get_model", "model_names", "register"]
+__all__ = ["LOAD_PATHS", "MOTIONS", "Mechanics", "SimSpec", "get_model", "model_names", "register"]
 
 F64 = NDArray[np.float64]
 LOAD_PATHS = ("warm", "rest")
+#: the twin's motions on a clock (``SimSpec.motion``), the default first
+MOTIONS = ("linearised", "newmark")
 
 
 class Mechanics(Protocol):
@@ -114,9 +116,12 @@ class SimSpec:
     the shape is a function of the volts alone (the state reached by loading from rest, as an FEA
     run would). They differ where the sample has several stable states (its serpentines' legs can
     twist either way: docs/physics.md, "Load-path dependence"); ``rest`` costs a solve from the
-    0 V state per settle. ``motion_dt_ms``: the time step (ms) of the twin's motion on a clock
-    (a sequence played in time). Unknown models and load paths are refused here, when the
-    settings are parsed."""
+    0 V state per settle. ``motion``: the twin's motion on a clock (a sequence played in time):
+    ``linearised`` (the default), the quasi-static path plus the dynamics linearised about it
+    (:mod:`metatwin.twin.dynamics_linearised`, time step ``linear_dt_ms``), or ``newmark``, the
+    nonlinear corotational Newmark integrator (:class:`metatwin.twin.dynamics_corot.Motion`, time
+    step ``motion_dt_ms``), its reference. Unknown models, load paths and motions are refused
+    here, when the settings are parsed."""
 
     ds_mm: float = 0.05
     render_ds_mm: float = 0.3
@@ -129,11 +134,17 @@ class SimSpec:
     piece_mm: float = PIECE_MM
     load_path: str = "warm"
     motion_dt_ms: float = 0.5
+    motion: str = "linearised"
+    linear_dt_ms: float = 4.2
 
     def __post_init__(self) -> None:
         get_model(self.model)
         if not (self.motion_dt_ms > 0 and self.motion_dt_ms <= 10.0):
             raise ConfigError(f"sim.motion_dt_ms must be in (0, 10] ms, got {self.motion_dt_ms!r}")
+        if self.motion not in MOTIONS:
+            raise ConfigError(f"sim.motion must be 'linearised' or 'newmark', got {self.motion!r}")
+        if not (self.linear_dt_ms > 0 and self.linear_dt_ms <= 50.0):
+            raise ConfigError(f"sim.linear_dt_ms must be in (0, 50] ms, got {self.linear_dt_ms!r}")
         if self.load_path not in LOAD_PATHS:
             raise ConfigError(f"sim.load_path must be 'warm' or 'rest', got {self.load_path!r}")
 
