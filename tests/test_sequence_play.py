@@ -101,10 +101,11 @@ def test_volts_are_quantised_to_the_pwm_step():
 
 
 def test_the_twin_on_a_clock_is_the_response_integrator_and_comes_to_rest_on_the_statics():
-    """``apply_timed`` + ``advance`` integrate the corotational Newmark dynamics of the time
-    response (the same trajectory, step by step), and a held frame comes to rest on an
-    equilibrium under its volts. (Not the quasi-static path's: the 2x2's slack legs have several
-    stable states, and this step's dynamics end in another one, 0.22 mm lower at n0_0.)"""
+    """With ``sim.motion = newmark``, ``apply_timed`` + ``advance`` integrate the corotational
+    Newmark dynamics of the time response (the same trajectory, step by step), and a held frame
+    comes to rest on an equilibrium under its volts. (Not the quasi-static path's: the 2x2's slack
+    legs have several stable states, and this step's dynamics end in another one, 0.22 mm lower
+    at n0_0; the default, linearised motion stays on the path's, tests/test_twin_motion.py.)"""
     from metatwin.twin.backend import open_twin
     from metatwin.twin.dynamics_corot import integrate
     from metatwin.twin.mechanics import SimSpec
@@ -112,7 +113,7 @@ def test_the_twin_on_a_clock_is_the_response_integrator_and_comes_to_rest_on_the
 
     s = get_sample("2x2-nonlinear")
     dt = 1.0
-    with open_twin(s, sim=SimSpec(motion_dt_ms=dt)) as twin:
+    with open_twin(s, sim=SimSpec(motion="newmark", motion_dt_ms=dt)) as twin:
         a = twin.network.current_matrix
         q0 = twin._q.copy()
         v = np.array([0.6, 0.0, 0.0, 0.6, 0.0, 0.0, 0.0, 0.0])
