@@ -169,10 +169,11 @@ def analyse(jac_mm: F64, residual_mm: F64, keys: Sequence[FitKey], u: F64, noise
 def _lead(vec: F64, coef: F64) -> int:
     """The key a combination is normalised on: of the keys with a sizeable part in it (a tenth
     of the largest, in resolution units), the one of the smallest coefficient (so the others'
-    exponents are whole multiples where the law has them: 1, -1, -3), the first of equals."""
+    exponents are whole multiples where the law has them: 1, -1, -3), the first in the fit's
+    order of those within 10% of it."""
     big = np.flatnonzero(np.abs(vec) >= 0.1 * np.abs(vec).max())
     mags = np.abs(coef[big])
-    return int(big[np.flatnonzero(mags <= mags.min() * 1.01)[0]])
+    return int(big[np.flatnonzero(mags <= mags.min() * 1.1)[0]])
 
 
 def _combination(e: F64, u_idx: NDArray[np.int64], keys: Sequence[FitKey], by_key: dict[str, FitKey], u: F64,

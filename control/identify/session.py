@@ -193,9 +193,10 @@ def header_lines(result: FitResult) -> list[str]:
              f"fitted: {', '.join(rep['fit'])}",
              f"residual RMS {1e3 * rep['residual_rms_mm']:.2f} um; held-out max |e| "
              f"{100 * rep['heldout_max_abs_error']:.3f}% L "
-             f"(the start twin {100 * rep['nominal_heldout_max_abs_error']:.3f}% L)",
-             "identified (value +- 95% half-width):"]
-    lines += [f"  {k} = {p['value']:.6g} +- {p['ci95']:.3g} {p['unit']}" for k, p in rep["params"].items()]
+             f"(the start twin {100 * rep['nominal_heldout_max_abs_error']:.3f}% L)"]
+    if rep["params"]:
+        lines.append("identified (value +- 95% half-width):")
+        lines += [f"  {k} = {p['value']:.6g} +- {p['ci95']:.3g} {p['unit']}" for k, p in rep["params"].items()]
     if rep["combinations"]:
         lines.append("not fixed on their own; the data fix these combinations (the values below meet them):")
         lines += [f"  {expr} = {c['value']:.6g} +- {100 * c['ci95']:.3g}%" if c["ci95_is"] == "relative" else
