@@ -343,5 +343,6 @@ def _extremes(cfg: OpticsConfig, mplant: OpticalPlant, rm: ResidualModel, start:
         out[key] = {"u5_model_twin_mm": ex.u5_mm, "spot_distance_model_twin_mm": ex.spot_distance_mm,
                     "overlap": ex.overlap, "message": ex.message, "volts": ex.volts.tolist(),
                     "plant_spot_distance_mm": check.spot_distance_mm, "plant_u5_mm": check.u5_mm,
-                    "plant_u5_truth_mm": check.truth_u5_mm}
+                    "plant_u5_truth_mm": check.truth_u5_mm,
+                    "plant_spots": list(check.spots.truth_status or check.spots.reasons)}
     return out
