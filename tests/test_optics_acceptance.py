@@ -1,6 +1,6 @@
 """The three optical configurations on the twin, as shipped: top camera, stereo pair, every loop.
 
-Slow (8-11 min a configuration on a 2-core machine). docs/optics.md lists the figures they print
+Slow (6-9 min a configuration on a 2-core machine). docs/optics.md lists the figures they print
 (``metatwin run scenarios/3x3_optical_<x>.toml --json``)."""
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ from metatwin.control.scenario import load_scenario
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.slow  # a whole optical run: ~10 min
+@pytest.mark.slow  # a whole optical run: 6-9 min on 2 cores, more when they are shared
+@pytest.mark.timeout(3600)
 @pytest.mark.parametrize("name", ["a", "b", "c"])
 def test_spots_overlap_and_u5_held(name: str, tmp_path: Path) -> None:
     scn = load_scenario(ROOT / "scenarios" / f"3x3_optical_{name}.toml")
