@@ -123,3 +123,14 @@ def test_the_first_mode_is_the_linear_meshs():
     sample = get_sample("1x8-beams")
     model = build_corot(sample, FieldSpec(), gravity=False)
     assert S.first_mode_hz(model, np.zeros(model.n_dof)) == pytest.approx(linear_first_frequency_hz(sample), rel=0.01)
+
+
+def test_the_adjoint_rows_are_the_columns(magnet_model):
+    """Node rows of -H^-1 dg/dp by the adjoint (one solve per node) equal those of the columns."""
+    _, model, current, q = magnet_model
+    tangent = S.EquilibriumTangent(model, q, current)
+    pcs = model.pieces
+    groups = [pcs.beam_of == b for b in range(len(SAMPLE.beams))]
+    rhs = S.tensor_gradients(model, q, k=pcs.const["k"], groups=groups)  # 12 columns, 4 node rows
+    nz = model.node_dof[:, 2]
+    assert np.abs(tangent.rows(nz, rhs) - tangent.sensitivity(rhs)[nz]).max() < 1e-9 * np.abs(rhs).max()

@@ -219,6 +219,21 @@ class EquilibriumTangent:
             return -self._lu.solve(rhs)
         return np.column_stack([-self._lu.solve(rhs[:, j]) for j in range(rhs.shape[1])])
 
+    def rows(self, dofs: NDArray[np.int64], dg_dp: F64) -> F64:
+        """``(-H^-1 dg/dp)[dofs]`` (len(dofs), m): by the adjoint (H is symmetric: one solve per
+        dof asked for) where there are more columns than dofs, else by the columns."""
+        rhs = np.asarray(dg_dp, dtype=float).reshape(len(self.residual), -1)
+        dofs = np.asarray(dofs, dtype=np.int64)
+        if rhs.shape[1] <= len(dofs):
+            return self.sensitivity(rhs)[dofs]
+        unit = np.zeros(len(self.residual))
+        adj = np.empty((len(dofs), len(self.residual)))
+        for k, d in enumerate(dofs):
+            unit[d] = 1.0
+            adj[k] = self._lu.solve(unit)
+            unit[d] = 0.0
+        return -adj @ rhs
+
 
 def first_mode_hz(model: CorotModel, q: F64, beam_current_ma: F64 | None = None) -> float:
     """The lowest natural frequency (Hz) of ``model`` about its equilibrium ``q`` (under

@@ -307,21 +307,19 @@ class TwinChain:
         nz = model.node_dof[:, 2]
         zero_i = np.zeros(self.currents.shape[1])
         assert self.q0 is not None
-        dq0 = EquilibriumTangent(model, self.q0, zero_i).sensitivity(self._rhs(setup, model, self.q0, zero_i, keys,
-                                                                                 self.twin))
-        dzero = dq0[nz]
+        dzero = EquilibriumTangent(model, self.q0, zero_i).rows(nz, self._rhs(setup, model, self.q0, zero_i, keys,
+                                                                               self.twin))
         if self.intact is not None and self.q0_intact is not None:
             intact = setup.intact()
             m0 = self.intact.model(intact)
-            dq0i = EquilibriumTangent(m0, self.q0_intact, zero_i).sensitivity(
-                self._rhs(intact, m0, self.q0_intact, zero_i, keys, self.intact))
-            dzero = dq0i[m0.node_dof[:, 2]]
+            dzero = EquilibriumTangent(m0, self.q0_intact, zero_i).rows(
+                m0.node_dof[:, 2], self._rhs(intact, m0, self.q0_intact, zero_i, keys, self.intact))
         for i in range(n):
             q = self.states[i]
             assert q is not None
-            dq = EquilibriumTangent(model, q, self.currents[i]).sensitivity(
-                self._rhs(setup, model, q, self.currents[i], keys, self.twin))
-            jac[i][:, cols] = dq[nz] - dzero
+            dz = EquilibriumTangent(model, q, self.currents[i]).rows(
+                nz, self._rhs(setup, model, q, self.currents[i], keys, self.twin))
+            jac[i][:, cols] = dz - dzero
 
     def _fd_columns(self, setup: TwinSetup, keys: list[FitKey], n: int, jac: F64, cols: list[int]) -> None:
         base = self.predict_heights_now(n)
