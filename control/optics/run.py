@@ -211,9 +211,12 @@ def run_optics(scn: Scenario, backend: str, plant: Backend, measure: Measure | N
         rm = ResidualModel(feasible.centre_v, d0, g, float(model.predict_mm(feasible.centre_v)[node]),
                            np.asarray(model.c_mm_per_v[node], dtype=float))
         x_model = model_answer(rm, cfg, feasible)
+        predicted = rm.predict(x_model, cfg)
+        d_pred = float(np.linalg.norm(predicted[:2]) / np.sqrt(max(s.w_optic, 1e-12)))
+        u5_pred = float(predicted[2] / np.sqrt(max(s.w_shape, 1e-12)) + s.u5_target_mm)
+        message = f"the model-driven answer predicts d = {d_pred:.3f} mm, u5 = {u5_pred:.3f} mm"
         sink.text(f"spot model G at mid-range: D0 = ({d0[0]:.2f}, {d0[1]:.2f}) mm, largest |G| "
-                  f"{float(np.abs(g).max()):.2f} mm/V; model-driven answer predicts d = "
-                  f"{float(np.linalg.norm(rm.predict(x_model, cfg)[:2]) / np.sqrt(max(s.w_optic, 1e-12))):.3f} mm")
+                  f"{float(np.abs(g).max()):.2f} mm/V; {message}")
 
         def progress_sink(controller: str, ev: OpticalEvaluation, frame: Any) -> None:
             sink(controller, ev, frame)
@@ -248,7 +251,12 @@ def run_optics(scn: Scenario, backend: str, plant: Backend, measure: Measure | N
             answers[name], checks[name] = check.applied_v, check
             sink.text(f"{name}: {res.stop_reason}; {res.evaluations} evaluations; checked: d = "
                       f"{check.spot_distance_mm:.3f} mm, u5 = {u5_st:.3f} mm (stereo)", name)
-        out: dict[str, Any] = {"controllers": rows}
+        out: dict[str, Any] = {
+            "controllers": rows,
+            "target": {"node": cfg.node, "u5_target_mm": s.u5_target_mm, "beam_radius_mm": cfg.radius_mm},
+            "model": {"description": model.describe(), "rank": model.rank(), "condition": model.condition(),
+                      "reachable": bool(d_pred < cfg.radius_mm), "message": message},
+        }
         optics: dict[str, Any] = {
             "beam_radius_mm": cfg.radius_mm, "u5_target_mm": s.u5_target_mm, "node": cfg.node,
             "lasers": {b.name: b.to_dict() for b in cfg.lasers},
@@ -291,10 +299,11 @@ def run_optics(scn: Scenario, backend: str, plant: Backend, measure: Measure | N
         out["optics"] = optics
         if progress is not None and primary:
             truth = optics["spot_distance_truth_mm"]
+            by = "the stereo pair" if scn.measurement.source == "vision" else "the twin's truth"
             lo, hi = optics.get("lowest_u5_mm", float("nan")), optics.get("highest_u5_mm", float("nan"))
             print(f"optics ({primary}): d = {optics['spot_distance_mm']:.3f} mm (geometric "
                   f"{float('nan') if truth is None else truth:.3f} mm; beam radius {cfg.radius_mm:g} mm), "
-                  f"u5 = {optics['u5_stereo_mm']:.3f} mm by the stereo pair (target {s.u5_target_mm:g} mm); "
+                  f"u5 = {optics['u5_stereo_mm']:.3f} mm by {by} (target {s.u5_target_mm:g} mm); "
                   f"overlapping u5 from {lo:.3f} to {hi:.3f} mm", file=progress, flush=True)
         return out
     finally:
