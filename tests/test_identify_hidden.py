@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import pytest
 
 from metatwin.control.cli.main import main
 from metatwin.control.identify.paramfile import read_params
 
+ROOT = Path(__file__).resolve().parent.parent
 TRUTH = {"field.tesla": 0.205, "pi.young_gpa": 2.9, "field.dx_mm": 3.0, "field.dy_mm": -2.0,
          "field.dtheta_deg": 5.0}
 DAMAGED, FACTOR = "row1.2", 0.6
@@ -84,6 +86,7 @@ def test_hidden_truth_measured_by_its_truth(tmp_path, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(7200)
 def test_hidden_truth_through_the_stereo_pipeline(tmp_path, capsys):
     """Slow (minutes): the rendered stereo pair measures the hidden twin; every beam's factor is
     fitted with the field, the modulus and the pose (the gauge puts the beams' median at 1), the
@@ -91,11 +94,13 @@ def test_hidden_truth_through_the_stereo_pipeline(tmp_path, capsys):
     as the hidden twin does."""
     report, out = _identify(tmp_path, capsys,
                             "field.tesla,pi.young_gpa,field.dx_mm,field.dy_mm,field.dtheta_deg,perturbation.stiffness.*",
-                            "--probe-set", "walk", "--probes", "48", "--heldout", "4", "--probe-amplitude", "0.8",
-                            "--walk-step-v", "0.4", "--frames", "4", "--max-evaluations", "25", quiet=False)
-    print(json.dumps({k: report[k] for k in ("params", "combinations", "unidentified", "gauge", "residual_rms_mm",
-                                             "heldout_max_abs_error", "nominal_heldout_max_abs_error", "optimizer",
-                                             "wall_s")}, indent=1))
+                            "--probe-set", "walk", "--probes", "48", "--heldout", "4", "--probe-amplitude", "0.6",
+                            "--walk-step-v", "0.3", "--frames", "4", "--max-evaluations", "25", quiet=False)
+    with capsys.disabled():  # the recovered values and intervals, on the terminal (pytest -s)
+        print(json.dumps({k: report.get(k) for k in ("params", "combinations", "unidentified", "gauge", "screen",
+                                                     "residual_rms_mm", "heldout_max_abs_error",
+                                                     "nominal_heldout_max_abs_error", "optimizer", "wall_s")},
+                         indent=1))
     _check_recovery(report)
     factors = {k.removeprefix("perturbation.stiffness."): _value(report, k) for k in report["fitted"]
                if k.startswith("perturbation.stiffness.")}
@@ -116,7 +121,8 @@ def test_hidden_truth_through_the_stereo_pipeline(tmp_path, capsys):
         heights[name] = json.loads(capsys.readouterr().out)["node_z_mm"]
     miss = {k: max(abs(a - b) for a, b in zip(heights[k], heights["hidden"], strict=True)) / 18.0
             for k in ("fitted", "nominal")}
-    print("settle miss, fraction of L:", miss)
+    with capsys.disabled():
+        print("settle miss, fraction of L:", miss)
     assert miss["fitted"] < 0.02 and miss["nominal"] > miss["fitted"]
 
 
@@ -134,3 +140,23 @@ def test_the_first_mode_separates_the_field_from_the_modulus(tmp_path, capsys):
     assert timed["params"]["field.tesla"]["value"] == pytest.approx(0.205, rel=0.02)
     assert timed["params"]["pi.young_gpa"]["value"] == pytest.approx(2.9, rel=0.02)
     assert timed["first_mode"]["fitted_hz"] == pytest.approx(timed["first_mode"]["measured_hz"], rel=1e-3)
+
+
+@pytest.mark.slow
+def test_a_run_folders_measurements_fit_the_twin(tmp_path, capsys):
+    """Slow (~1 min): a run on a 2x2 whose E is 2.8 GPa, and the fit from its recording, started
+    from 2.5 GPa: the slack 2x2's trials end on another branch than the load path, the fit goes
+    on from the path's states and ends on the run's B / E; the file reproduces it."""
+    run = tmp_path / "run"
+    assert main(["run", str(ROOT / "scenarios" / "2x2_nonlinear.toml"), "--out", str(run),
+                 "--set", "measurement.source=truth", "--set", 'controllers=["model", "broyden"]',
+                 "--set", "pi.young_gpa=2.8", "--quiet", "--json"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "from.toml"
+    assert main(["identify", "--from", str(run), "--fit", "field.tesla,pi.young_gpa", "--set", "pi.young_gpa=2.5",
+                 "--heldout", "1", "--out", str(out), "--json", "--quiet"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["source"].startswith(f"run folder {run}")
+    assert _b_over_e(report) == pytest.approx(0.224 / 2.8, rel=0.02)
+    assert report["heldout_max_abs_error"] < 0.002 < report["nominal_heldout_max_abs_error"]
+    assert read_params(out)["pi"]["young_gpa"] == pytest.approx(report["fitted"]["pi.young_gpa"], rel=1e-6)

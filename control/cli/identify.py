@@ -64,6 +64,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fanout", default="serial", choices=("serial", "process", "ray"),
                    help="where finite-difference columns run (default serial)")
     p.add_argument("--workers", type=int, default=0, help="--fanout process/ray: workers (0: the cores)")
+    p.add_argument("--no-screen", action="store_true",
+                   help="keep every fitted beam factor (default: beams that read as intact are fixed at 1 "
+                        "and the rest fitted again)")
     p.add_argument("--json", action="store_true", help="print the JSON report")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(func=_identify)
@@ -132,7 +135,7 @@ def _identify(args: argparse.Namespace) -> int:
     opts = IdentifyOptions(args.fit, args.backend, args.rig, args.from_folder, args.probe_set, args.probes,
                            args.heldout, args.walk_step_v, args.probe_amplitude, args.noise_mm, args.max_evaluations,
                            res, args.fanout, args.workers, args.max_drives, args.f1_hz, args.f1_sigma_hz,
-                           args.measure_f1, args.frames)
+                           args.measure_f1, args.frames, not args.no_screen)
     result = identify(scn, opts, truth=tscn, truth_values=truth or None,
                       progress=None if args.quiet else sys.stderr)
     write_result(result, out)
@@ -175,6 +178,9 @@ def _lines(rep: dict[str, Any]) -> list[str]:
         lines += [f"  {k:32s} {u['value']:.6g} +- {u['ci95']:.3g} {u['unit']}" for k, u in loose.items()]
     if rep["gauge"]:
         lines.append(f"gauge: {rep['gauge']['reference']} = 1 ({rep['gauge']['why']})")
+    if "screen" in rep:
+        lines.append(f"screen: {len(rep['screen']['intact'])} beams read as intact, fixed at 1 "
+                     f"(first stage residual RMS {1e3 * rep['screen']['first_stage_residual_rms_mm']:.2f} um)")
     for n in rep["notes"]:
         lines.append(f"note: {n}")
     if "first_mode" in rep:

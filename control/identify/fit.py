@@ -8,13 +8,14 @@ by the keys' resolutions) moves the fit units ``u`` (``ln p`` for log keys) to m
 ``s`` the stereo scale (1 unless ``measurement.scale`` is fitted), ``y`` the measured heights. The
 Jacobian is the twin's own sensitivities where it has them and finite differences elsewhere.
 
-**The load path.** The optimiser's trials follow the parameters: each drive settles from its own
-state at the last trial (a few Newton steps, where the path from 0 V through the drives may snap
-through on its way at every trial). Its end is then checked on the device's load path (every
-drive from the one before, from 0 V): where the path's heights differ from the followed ones by
-more than a tenth of the noise floor, the path reached another branch of the serpentines' stable
-states at these parameters, and the fit goes on from the path's states (at most
-``MAX_PATH_ROUNDS`` times); the report's ``optimizer.path_check_max_move_mm`` lists the moves.
+**The load path.** The optimiser's trials first follow the parameters: each drive settles from
+its own state at the last trial (a few Newton steps, where the path from 0 V through the drives
+may snap through on its way at every trial), in rounds of ``ROUND_EVALUATIONS``, each round's end
+checked on the device's load path (every drive from the one before, from 0 V). Where the path's
+heights differ from the followed ones by more than a tenth of the noise floor, the path reaches
+other stable states of the serpentines than the followed ones, and from then on every trial
+follows the path (slower, and a function of the parameters alone). The fit ends where a round
+converged on heights the path confirms; ``optimizer.path_check_max_move_mm`` lists the checks.
 
 **Gauge.** Young's modulus multiplies every beam's stiffness, so with ``pi.young_gpa`` and every
 beam's factor fitted only the products ``E s_b`` enter the shapes (exactly, but for the stubs of cut
@@ -58,8 +59,8 @@ EXACT_FRACTION = 1e-4
 #: the end of a fit that followed the parameters is on the load path where the path's heights
 #: differ from the followed ones by at most this fraction of the noise floor
 PATH_FRACTION = 0.1
-#: how many times a fit goes on from the load path's states after its end was on another branch
-MAX_PATH_ROUNDS = 3
+#: the trials of one round that follows the parameters, before its end is checked on the load path
+ROUND_EVALUATIONS = 8
 
 
 class _Exact(Exception):
@@ -76,6 +77,8 @@ class FitResult:
     setup: TwinSetup
     values: dict[str, float]
     identified: tuple[str, ...]
+    #: the fit's built model and its setup: a later fit of the same twin starts from it
+    donor: tuple[TwinSetup, Any] | None = None
 
 
 def _gauge_keys(keys: Sequence[FitKey], setup: TwinSetup) -> list[int]:
@@ -135,7 +138,7 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
 
     def heights(u: F64) -> F64:
         if state["u"] is None or not np.array_equal(u, state["u"]):
-            state["pred"] = chain.predict(setup_at(u), n_fit, follow="parameters")
+            state["pred"] = chain.predict(setup_at(u), n_fit, follow=state["follow"])
             state["u"] = u.copy()
         scale = setup_at(u).scale
         return np.asarray(state["pred"] * scale)
@@ -172,29 +175,35 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
         n_before = state["n"]
         try:
             sol = least_squares(residual, u_start, jac=jacobian, bounds=(lo, hi), x_scale=res, method="trf",
-                                ftol=1e-10, xtol=1e-8, gtol=1e-10, max_nfev=budget)
+                                ftol=1e-8, xtol=1e-8, gtol=1e-8, max_nfev=budget)
             return np.asarray(sol.x, dtype=float), {"status": int(sol.status), "message": str(sol.message)}
         except _Exact:
             return state["exact"], {"status": 5, "message": f"residual below {EXACT_FRACTION:g} of the noise floor"}
         finally:
             state["rounds"].append(state["n"] - n_before)
 
-    # the fit follows the parameters (cheap small steps) and ends on the device's load path: where
-    # that reaches another branch of the stable states, it goes on from there
+    # the trials follow the parameters (cheap small steps) in rounds, each checked on the device's
+    # load path; once the path reaches other states than the followed ones, the trials follow the
+    # path from then on (each a function of the parameters alone)
     state["rounds"] = []
-    u, status = solve(u0, max_evaluations)
+    state["follow"] = "parameters"
+    u = u0
     branch_moves: list[float] = []
     while True:
+        budget = max_evaluations - state["n"]
+        u, status = solve(u, budget if state["follow"] == "path" else min(budget, ROUND_EVALUATIONS))
         cont = heights(u)
         on_path = chain.predict(setup_at(u), n_all, follow="path") * setup_at(u).scale
         state["u"] = None  # (the next trial goes on from the path's states)
         moved = float(np.max(np.abs(on_path[:n_fit] - cont)[ok]))
         branch_moves.append(moved)
-        budget = max_evaluations - state["n"]
-        if moved <= PATH_FRACTION * noise_mm or budget < 2 or len(branch_moves) > MAX_PATH_ROUNDS:
+        if moved > PATH_FRACTION * noise_mm:
+            state["follow"] = "path"
+        converged = status["status"] != 0 and moved <= PATH_FRACTION * noise_mm
+        if converged or max_evaluations - state["n"] < 2:
             break
-        u, status = solve(u, budget)
-    status.update({"nfev": state["n"], "rounds": state["rounds"], "path_check_max_move_mm": branch_moves})
+    status.update({"nfev": state["n"], "rounds": state["rounds"], "path_check_max_move_mm": branch_moves,
+                   "trials_followed": state["follow"]})
     values = {k.key: k.from_fit(float(x)) for k, x in zip(keys, u, strict=True)}
 
     # the gauge of E and the beams' factors
@@ -272,7 +281,7 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     if truth:
         report["truth"] = dict(truth)
     ident_keys = tuple(params)
-    return FitResult(report, fitted, values, ident_keys)
+    return FitResult(report, fitted, values, ident_keys, (chain.twin.base, chain.twin.base_model))
 
 
 def _notes(start: TwinSetup, keys: Sequence[FitKey]) -> list[str]:

@@ -55,6 +55,7 @@ class IdentifyOptions:
     f1_sigma_hz: float = 0.1
     measure_f1: bool = False
     frames: int = 1
+    screen: bool = True
 
 
 def start_setup(scn: Scenario) -> TwinSetup:
@@ -149,11 +150,70 @@ def identify(scn: Scenario, opts: IdentifyOptions, *, truth: Scenario | None = N
     with get_mapper(opts.fanout, opts.workers) as mapper:
         result = fit_twin(start, keys, drives, noise_mm=opts.noise_mm, max_evaluations=opts.max_evaluations,
                           mapper=mapper, progress=progress, truth=truth_values, donor=donor)
+        intact = _intact_beams(result, keys) if opts.screen else []
+        if intact:  # the damaged beams found, the fit again with the intact ones fixed at 1
+            result = _second_stage(result, start, keys, intact, drives, opts, mapper, progress, truth_values)
     result.report["scenario"] = scn.name
     result.report["backend"] = "run folder" if opts.from_folder else opts.backend
     if scn.params:
         result.report["start_params"] = scn.params
     return result
+
+
+#: beam factors fitted at least this many at once are screened (``IdentifyOptions.screen``)
+SCREEN_MIN_BEAMS = 4
+
+
+def _intact_beams(result: FitResult, keys: list[FitKey]) -> list[str]:
+    """The fitted beams whose factor is 1 within its own 95% interval (|ln s| <= its half-width),
+    where at least SCREEN_MIN_BEAMS beams were fitted and some are not (else none)."""
+    beams = [k for k in keys if k.kind == "stiffness"]
+    if len(beams) < SCREEN_MIN_BEAMS:
+        return []
+    rep = result.report
+    intact = []
+    for k in beams:
+        entry = rep["params"].get(k.key) or rep["unidentified"].get(k.key)
+        s = result.values[k.key]
+        ci_u = math.inf if entry is None or entry["ci95"] is None else entry["ci95"] / s
+        if rep["gauge"].get("reference") == k.key or abs(math.log(s)) <= ci_u:
+            intact.append(k.beam)
+    return intact if len(intact) < len(beams) else []
+
+
+def _second_stage(first: FitResult, start: TwinSetup, keys: list[FitKey], intact: list[str], drives: Drives,
+                  opts: IdentifyOptions, mapper: Any, progress: TextIO | None,
+                  truth_values: dict[str, Any] | None) -> FitResult:
+    """The fit again, from the first one's point, with the intact beams fixed at 1: the pose and
+    the field are no longer shared with some forty factors that the data tell apart only
+    loosely. Its intervals hold given those beams intact."""
+    from metatwin.control.identify.keys import with_values
+
+    kept = [k for k in keys if not (k.kind == "stiffness" and k.beam in intact)]
+    second_start = with_values(start, {**{k.key: first.values[k.key] for k in kept},
+                                       **{f"{STIFFNESS_PREFIX}{b}": 1.0 for b in intact}})
+    if progress is not None:
+        print(f"[identify] screen: {len(intact)} beams read as intact and are fixed at 1; fitting "
+              f"{', '.join(k.key for k in kept)} again", file=progress, flush=True)
+    result = fit_twin(second_start, kept, drives, noise_mm=opts.noise_mm, max_evaluations=opts.max_evaluations,
+                      mapper=mapper, progress=progress, truth=truth_values, donor=first.donor)
+    rep, one = result.report, first.report
+    for key, p in rep["params"].items():
+        p["start"] = one["params"].get(key, one["unidentified"].get(key, {})).get("start", p["start"])
+    rep["nominal_heldout_max_abs_error"] = one["nominal_heldout_max_abs_error"]
+    rep["nominal_heldout_rms_error"] = one["nominal_heldout_rms_error"]
+    rep["nominal_fit_max_abs_error"] = one["nominal_fit_max_abs_error"]
+    rep["fit"] = one["fit"]
+    rep["screen"] = {
+        "intact": intact, "rule": "a beam whose factor is 1 within its 95% interval is fixed at 1 and the rest "
+                                  "fitted again",
+        "first_stage": {k: one["fitted"][k] for k in one["fitted"]},
+        "first_stage_residual_rms_mm": one["residual_rms_mm"]}
+    rep["evaluations"] += one["evaluations"]
+    rep["wall_s"] += one["wall_s"]
+    values = {**result.values, **{f"{STIFFNESS_PREFIX}{b}": 1.0 for b in intact}}
+    rep["fitted"] = {k: values[k] for k in one["fitted"]}
+    return dataclasses.replace(result, values=values)
 
 
 def params_tables(result: FitResult, keys: list[FitKey] | None = None) -> dict[str, dict[str, Any]]:
@@ -170,7 +230,8 @@ def params_tables(result: FitResult, keys: list[FitKey] | None = None) -> dict[s
         if key in free or key == "measurement.scale":
             continue
         if key.startswith(STIFFNESS_PREFIX):
-            stiffness[key.removeprefix(STIFFNESS_PREFIX)] = value
+            if value != 1.0:  # (an intact beam is the default)
+                stiffness[key.removeprefix(STIFFNESS_PREFIX)] = value
             continue
         table, _, leaf = key.partition(".")
         tables.setdefault(table, {})[leaf] = value
@@ -210,6 +271,8 @@ def header_lines(result: FitResult) -> list[str]:
         lines += [f"  {k} = {u['value']:.6g} +- {u['ci95']:.3g} {u['unit']}" for k, u in loose.items()]
     if rep["gauge"]:
         lines.append(f"gauge: {rep['gauge']['reference']} = 1 ({rep['gauge']['why']})")
+    if "screen" in rep:
+        lines.append(f"screen: beams read as intact and fixed at 1: {', '.join(rep['screen']['intact'])}")
     lines += [f"note: {n}" for n in rep["notes"]]
     return lines
 
