@@ -89,18 +89,42 @@ def test_the_default_clock_carries_the_translations_over_a_switch_and_comes_to_r
         motion = twin._motion
         assert isinstance(motion, LinearisedMotion)
         q_before, v_before = motion.q.copy(), motion.v.copy()
-        twin.apply_timed(np.array([0.0, 0.3, 0.3, 0.0, 0.2, 0.0, 0.0, 0.0]))
+        twin.apply_timed(np.array([0.2, 0.1, 0.1, 0.2, 0.1, 0.0, 0.0, 0.0]))
+        assert twin.last.settled_by == "path" and motion.nonlinear_switches == 0
         moving = motion.mass > 0
         assert np.abs(motion.q - q_before)[moving].max() < 1e-12
         assert np.abs(motion.v - v_before)[moving].max() < 1e-12
         d = motion.q - motion.anchor
-        assert np.abs(d[moving]).max() > 1e-2  # (the anchor has moved)
+        assert np.abs(d[moving]).max() > 0.1  # (the anchor has moved)
         assert np.abs(motion._k @ d)[~moving].max() < 1e-9 * np.abs(motion._k @ d).max()
         assert np.array_equal(motion.anchor, twin._q)
         twin.advance(5.0)
         assert np.abs(twin.node_dz_mm() - twin.static_dz_mm()).max() > 1e-3  # on its way ...
         twin.advance(400.0)
         assert np.abs(twin.node_dz_mm() - twin.static_dz_mm()).max() < 1e-4  # ... and there
+
+
+def test_after_a_snap_through_the_frame_is_the_nonlinear_integrator_s():
+    """A switch whose settle snaps through (the 2x2's slack legs): until the next switch the
+    motion is the Newmark integrator's, step for step (as ``integrate`` from rest gives it)."""
+    from metatwin.twin.backend import open_twin
+
+    with open_twin(get_sample("2x2-nonlinear")) as twin:
+        twin.apply(np.array([0.3, 0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0]))
+        q0 = twin._q.copy()
+        v = np.array([0.0, 0.3, 0.3, 0.0, 0.2, 0.0, 0.0, 0.0])
+        twin.apply_timed(v)
+        assert twin.last.settled_by != "path"
+        motion = twin._motion
+        assert motion.nonlinear_switches == 1
+        ref, _, _ = integrate(twin.reduced, twin.network.current_matrix @ v, q0, motion.mass, motion.alpha,
+                              motion.beta, 0.5, 12, 1e-7)
+        nodes = twin.reduced.node_dof[:, 2]
+        seen = []
+        for _ in range(3):
+            twin.advance(2.0)
+            seen.append(motion.q[nodes] - q0[nodes])
+        assert np.allclose(np.array(seen), ref[4::4], atol=1e-9)
 
 
 @pytest.mark.parametrize(("key", "value", "message"), [
@@ -133,10 +157,12 @@ def test_the_linearised_motion_follows_the_converged_reference_on_the_shipped_se
 
     volts = sequence_schedule(ROOT / "scenarios" / scenario)[first:first + frames]
     ours = play_schedule(sample, volts).dz_mm
-    reference, _ = converged_reference(sample, volts)
+    reference, dt = converged_reference(sample, volts)
     scale = float(np.abs(reference).max())
+    error = float(np.abs(ours - reference).max()) / scale
+    print(f"{scenario} frames {first}-{first + frames - 1}: {100 * error:.2f}% of {scale:.3f} mm (reference {dt} ms)")
     assert scale > 0.1
-    assert np.abs(ours - reference).max() < 0.05 * scale
+    assert error < 0.05
 
 
 @pytest.mark.slow  # ~15 min: the 8x8's plan and its Newmark reference at 0.5 and 0.25 ms
@@ -149,6 +175,8 @@ def test_the_linearised_motion_follows_the_reference_on_the_8x8_morph():
     k = int(np.argmax(np.abs(np.diff(volts, axis=0)).max(axis=1)))
     window = volts[max(k - 1, 0):max(k - 1, 0) + 3]
     ours = play_schedule("8x8", window).dz_mm
-    reference, _ = converged_reference("8x8", window, start_ms=0.5)
+    reference, dt = converged_reference("8x8", window, start_ms=0.5)
     scale = float(np.abs(reference).max())
-    assert np.abs(ours - reference).max() < 0.05 * scale
+    error = float(np.abs(ours - reference).max()) / scale
+    print(f"8x8 morph frames {k - 1}-{k + 1}: {100 * error:.2f}% of {scale:.3f} mm (reference {dt} ms)")
+    assert error < 0.05

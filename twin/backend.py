@@ -134,7 +134,8 @@ class TwinBackend:
         equilibrium under them is settled (:meth:`static_dz_mm`), and the sample moves towards
         it from where it is, with the velocity it has, as :meth:`advance` lets device time pass:
         by ``sim.motion`` (``linearised``, the default: the dynamics linearised about that
-        equilibrium, :class:`~metatwin.twin.dynamics_linearised.LinearisedMotion`; ``newmark``:
+        equilibrium, :class:`~metatwin.twin.dynamics_linearised.LinearisedMotion`, nonlinear until
+        the next switch where the settle did not follow the path; ``newmark``:
         the nonlinear corotational Newmark integrator, :class:`~metatwin.twin.dynamics_corot.Motion`).
         Needs the corotational model; :meth:`apply` and :meth:`reset` stop the clock."""
         from metatwin.twin.dynamics_corot import Motion
@@ -148,8 +149,9 @@ class TwinBackend:
                             if self.sim.motion == "linearised" else Motion(self.reduced, self._q,
                                                                            dt_ms=self.sim.motion_dt_ms))
         self.settle(v)
-        if isinstance(self._motion, LinearisedMotion):
-            self._motion.switch(self._current, self._q, self._tangent)  # (the settle's tangent: no assembly)
+        if isinstance(self._motion, LinearisedMotion):  # (the settle's tangent: no assembly; after a
+            # snap-through or a relaxation the nonlinear integrator takes the frame)
+            self._motion.switch(self._current, self._q, self._tangent, nonlinear=self.last.settled_by != "path")
         else:
             self._motion.switch(self._current)
         return v

@@ -28,9 +28,18 @@ it in the linear model (they carry no inertia: ``d_r = -K_rr^-1 K_rt d_t``), and
 rotations' velocities. (The rotations' own difference between two anchors, where a leg has
 twisted, would be charged by the linear model as a large spurious strain.)
 
-The linearisation's error is second order in the deviation; ``metatwin bench sequence`` and
-``tests/test_twin_motion.py`` measure it against the nonlinear integrator at a converged time
-step. Time in ms, lengths in mm, masses in mg.
+The linearisation's error is second order in the deviation, but it is not small where the
+quasi-static path met a limit point and the settle snapped through (or relaxed) to the new
+equilibrium: the anchor lies beyond a soft, strongly nonlinear region the deviation has to cross.
+After such a switch (``nonlinear``), and where the anchor's tangent is not positive definite (a
+neutral state the settle accepts, about which the linear model would grow without bound), the
+time until the next switch is the nonlinear Newmark integrator's (:class:`_Stepper`, 0.5 ms
+steps) from where the sample is; the next switch goes on linearised. On a window of the 4x4 morph
+whose last frame snaps through, the linear model alone missed the converged motion there by 5.8%
+of the largest displacement, and by 5.2% when it took over 10 ms after the switch; the nonlinear
+frame by 0.45%, at the Newmark integrator's cost for that frame. ``metatwin bench sequence`` and
+``tests/test_twin_motion.py`` measure the motion against the nonlinear integrator at a converged
+time step. Time in ms, lengths in mm, masses in mg.
 """
 
 from __future__ import annotations
@@ -41,7 +50,7 @@ from numpy.typing import NDArray
 
 from metatwin.core.errors import DeviceError
 from metatwin.twin.dynamics import Damping
-from metatwin.twin.dynamics_corot import flat_damping
+from metatwin.twin.dynamics_corot import MOTION_DT_MS, _split_step, _State, _Stepper, flat_damping
 from metatwin.twin.statics import corot_solver
 from metatwin.twin.statics.corot_solver import Assembler, CorotModel, element_loads
 from metatwin.twin.statics.ldl import LDL, Factors, Pattern
@@ -56,6 +65,8 @@ F64 = NDArray[np.float64]
 LINEAR_DT_MS = 4.2
 #: TR-BDF2's parameter: its two stages share one matrix
 GAMMA = 2.0 - np.sqrt(2.0)
+#: the nonlinear integrator's Newton tolerance after a snap-through (mm), as the twin's settle
+NONLINEAR_TOL_MM = 1e-7
 
 
 class _RotationBlock:
@@ -109,8 +120,11 @@ class LinearisedMotion:
         self._c: sp.csc_matrix | None = None  # ... and the damping there
         self._rot: _RotationBlock | None = None
         self._step: tuple[float, LDL] | None = None  # (h, factorisation of c^2 M + c C + K)
-        #: the tangents assembled here (where a settle's cache did not hold the anchor's)
+        #: the tangents assembled here (where a settle's cache did not hold the anchor's), and the
+        #: switches followed by the nonlinear integrator
         self.tangents = 0
+        self.nonlinear_switches = 0
+        self._nonlinear: tuple[_Stepper, _State] | None = None  # (the Newmark integrator until the next switch)
 
     @property
     def q(self) -> F64:
@@ -123,35 +137,49 @@ class LinearisedMotion:
         return self._v
 
     # ----- the anchor -----------------------------------------------------------------------
-    def switch(self, beam_current_ma: F64, q_static: F64, cache: TangentCache | None = None) -> None:
+    def switch(self, beam_current_ma: F64, q_static: F64, cache: TangentCache | None = None,
+               nonlinear: bool = False) -> None:
         """The beam currents (mA) switch now, and ``q_static`` is the equilibrium under them
         (the twin's settle along the quasi-static path): it becomes the anchor, the deviation
         takes up the difference. ``cache``: the settle's tangent; where it belongs to
-        ``q_static`` (its ``tangent`` and ``jac``) no assembly is needed."""
-        q = self.q
+        ``q_static`` (its ``tangent``, ``jac`` and LDL') no assembly is needed.
+
+        The time until the next switch is the nonlinear Newmark integrator's instead where
+        ``nonlinear`` (the caller's settle did not follow the path continuously: a snap-through,
+        about whose end the linear model holds worst) or where the anchor's tangent is not
+        positive definite (a neutral state the settle accepted, about which the linear model
+        would grow without bound)."""
+        q, v = self.q, self._v
         found = np.array(q_static, dtype=float)
         asm = Assembler(self.red, element_loads(self.red, np.asarray(beam_current_ma, dtype=float)))
         self._asm = asm
         if (cache is not None and cache.q is not None and cache.lu is not None and "tangent" in cache.extra
                 and cache.q.shape == found.shape and np.array_equal(cache.q, found)):
-            self._use(asm, asm.pattern.csc(cache.extra["tangent"]), cache.extra["jac"])
+            hmat, jac, lu = asm.pattern.csc(cache.extra["tangent"]), cache.extra["jac"], cache.lu
         else:
-            self._refresh(asm, found)
+            _, hmat, _, jac = asm.mixed(found, corot_solver._stress(asm.data, asm.gather(found)))
+            self.tangents += 1
+            lu = asm.factor(hmat)
         self.anchor = found
-        assert self._k is not None and self._rot is not None
-        self._d = self._rot.slave(self._k, q - found)
-        self._v = self._rot.slave(self._k, self._v)
-
-    def _refresh(self, asm: Assembler, q: F64) -> None:
-        """The tangent at ``q`` (where the settle left none for it)."""
-        _, hmat, _, jac = asm.mixed(q, corot_solver._stress(asm.data, asm.gather(q)))
-        self.tangents += 1
-        self._use(asm, hmat, jac)
+        self._nonlinear = None
+        if not nonlinear and lu is not None and lu.positive_definite():
+            self._use(asm, hmat, jac)
+            assert self._k is not None and self._rot is not None
+            self._d = self._rot.slave(self._k, q - found)
+            self._v = self._rot.slave(self._k, v)
+            return
+        # the Newmark integrator's state: where the sample is, the new loads' acceleration
+        self.nonlinear_switches += 1
+        stepper = _Stepper(asm, self.mass, self.alpha, self.beta, NONLINEAR_TOL_MM)
+        force = -asm.gradient(q) - self.mass * self.alpha * v
+        a = np.where(self.mass > 0, force / np.where(self.mass > 0, self.mass, 1.0), 0.0)
+        self._nonlinear = (stepper, _State(q.copy(), v.copy(), a, corot_solver._stress(asm.data, asm.gather(q))))
+        self._d, self._v = q - found, v
 
     def _use(self, asm: Assembler, hmat: sp.csc_matrix, jac: F64) -> None:
-        """Linearise about the tangent ``hmat`` (with the pieces' deformation Jacobians ``jac``):
-        the damping ``alpha M + beta J' K_e J`` on its pattern, the rotation block's
-        factorisation, and no step matrix yet."""
+        """Linearise about the (positive definite) tangent ``hmat``, with the pieces' deformation
+        Jacobians ``jac``: the damping ``alpha M + beta J' K_e J`` on its pattern, the rotation
+        block's factorisation, and no step matrix yet."""
         pat = asm.pattern
         d_tan = np.swapaxes(jac, 1, 2) @ (asm.data["k"] @ jac)
         c = self.beta * pat.values(d_tan[asm._okm])
@@ -159,8 +187,8 @@ class LinearisedMotion:
         self._k, self._c = hmat, pat.csc(c)
         if self._rot is None:
             self._rot = _RotationBlock(pat, ~(self.mass > 0))
-        if not self._rot.factor(hmat):
-            raise DeviceError("dynamics: the anchor's rotations are not stable (indefinite block)")
+        if not self._rot.factor(hmat):  # (a principal block of a positive definite matrix)
+            raise DeviceError("dynamics: the anchor's rotation block is not positive definite")
         self._step = None
 
     # ----- the deviation --------------------------------------------------------------------
@@ -180,9 +208,12 @@ class LinearisedMotion:
     def advance(self, dt_ms: float) -> None:
         """Integrate ``dt_ms`` (ms) of device time under the present currents, in equal steps of
         at most ``dt_ms`` of the motion."""
-        if self._k is None:
+        if self._asm is None:
             raise DeviceError("dynamics: advance before any switch of the currents")
         if not dt_ms > 0:
+            return
+        if self._nonlinear is not None:
+            self._advance_nonlinear(float(dt_ms))
             return
         n = max(1, int(np.ceil(dt_ms / self.dt_ms - 1e-9)))
         h = float(dt_ms) / n
@@ -203,3 +234,18 @@ class LinearisedMotion:
             d, v = d_new, c * (d_new - dh)
         self._d, self._v = d, v
         self.t_ms += float(dt_ms)
+
+    def _advance_nonlinear(self, dt_ms: float) -> None:
+        """``dt_ms`` (ms) of the nonlinear Newmark integrator (:class:`~metatwin.twin.dynamics_corot.Motion`'s
+        steps of MOTION_DT_MS, each split where Newton does not converge); the deviation follows
+        its state."""
+        assert self._nonlinear is not None
+        stepper, state = self._nonlinear
+        left = dt_ms
+        while left > 1e-12:
+            h = min(MOTION_DT_MS, left)
+            state = _split_step(stepper, state, h, self.t_ms)
+            self.t_ms += h
+            left -= h
+        self._nonlinear = (stepper, state)
+        self._d, self._v = state.q - self.anchor, state.v
