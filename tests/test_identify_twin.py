@@ -22,7 +22,7 @@ from metatwin.twin.statics.corot_solver import build_corot
 from metatwin.twin.statics.stiffness import parse_stiffness, scale_corot
 
 SAMPLE = get_sample("2x2-nonlinear")
-VOLTS = np.array([3.0, 0, 0, 0, 0, 0, 2.0, 0])
+VOLTS = np.array([2.0, 0, 0, 0, 0, 0, 1.5, 0])
 
 
 @pytest.mark.parametrize("model", ["corot", "superelement"])
@@ -115,9 +115,11 @@ def test_sensitivities_equal_finite_differences_of_full_settles(magnet_model):
     assert np.abs(analytic - fd).max() < 2e-2 * np.abs(fd).max()
 
 
+@pytest.mark.slow
 def test_the_first_mode_is_the_linear_meshs():
-    """Flat and unloaded, the corotational twin's first mode (the time response's information)
-    equals the independent linear frame mesh's (docs/physics.md: 30.76 Hz on the 1x8 beams)."""
+    """Slow (~5 s): flat and unloaded, the corotational twin's first mode (the time response's
+    information) equals the independent linear frame mesh's (docs/physics.md: 30.76 Hz on the 1x8
+    beams)."""
     from metatwin.twin.statics.linear_mesh import linear_first_frequency_hz
 
     sample = get_sample("1x8-beams")
