@@ -88,14 +88,15 @@ def test_hidden_truth_measured_by_its_truth(tmp_path, capsys):
 @pytest.mark.slow
 @pytest.mark.timeout(7200)
 def test_hidden_truth_through_the_stereo_pipeline(tmp_path, capsys):
-    """Slow (minutes): the rendered stereo pair measures the hidden twin; every beam's factor is
-    fitted with the field, the modulus and the pose (the gauge puts the beams' median at 1), the
-    damaged beam is found and the fitted twin, applied with --params, settles the held-out drive
-    as the hidden twin does."""
+    """Slow (~20 min on a loaded 2-core machine): the rendered stereo pair measures the hidden twin
+    (4 frames a probe) along a walk from near mid-range; every beam's factor is fitted with the
+    field, the modulus and the pose (the gauge puts the beams' median at 1), the beams that read as
+    intact are fixed and the rest fitted again, the damaged beam is found, and the fitted twin,
+    applied with --params, settles a drive as the hidden twin does."""
     report, out = _identify(tmp_path, capsys,
                             "field.tesla,pi.young_gpa,field.dx_mm,field.dy_mm,field.dtheta_deg,perturbation.stiffness.*",
-                            "--probe-set", "walk", "--probes", "48", "--heldout", "4", "--probe-amplitude", "0.6",
-                            "--walk-step-v", "0.3", "--frames", "4", "--max-evaluations", "25", quiet=False)
+                            "--probe-set", "walk", "--probes", "48", "--heldout", "4", "--probe-amplitude", "0.1",
+                            "--walk-step-v", "0.35", "--frames", "4", "--max-evaluations", "25", quiet=False)
     with capsys.disabled():  # the recovered values and intervals, on the terminal (pytest -s)
         print(json.dumps({k: report.get(k) for k in ("params", "combinations", "unidentified", "gauge", "screen",
                                                      "residual_rms_mm", "heldout_max_abs_error",

@@ -17,6 +17,14 @@ other stable states of the serpentines than the followed ones, and from then on 
 follows the path (slower, and a function of the parameters alone). The fit ends where a round
 converged on heights the path confirms; ``optimizer.path_check_max_move_mm`` lists the checks.
 
+**Stages.** Which stable state the load path reaches at a bifurcation it passes depends on the
+parameters, so the objective has sheets, and a fit that starts far from the truth can settle on
+one where the truth's states are not (on the 4x4 hidden truth: residual 21 um against the stereo's
+10 um, the pose 1.2 mm off). Where there are at least ``3 STAGE_MIN_DRIVES`` fitted drives, the
+fit therefore grows through prefixes of them (a third, two thirds, all): a walk that starts near
+mid-range loads the sample little at first, where its states are unique, and each stage's point
+puts the next stage's drives on the load path from there (``optimizer.stages``).
+
 **Gauge.** Young's modulus multiplies every beam's stiffness, so with ``pi.young_gpa`` and every
 beam's factor fitted only the products ``E s_b`` enter the shapes (exactly, but for the stubs of cut
 beams): the fit then puts the beams' median factor to 1 (the sample's typical beam is intact, a
@@ -61,6 +69,8 @@ EXACT_FRACTION = 1e-4
 PATH_FRACTION = 0.1
 #: the trials of one round that follows the parameters, before its end is checked on the load path
 ROUND_EVALUATIONS = 8
+#: a fit of at least three times this many drives grows through prefixes of them (``_stages``)
+STAGE_MIN_DRIVES = 8
 
 
 class _Exact(Exception):
@@ -79,6 +89,14 @@ class FitResult:
     identified: tuple[str, ...]
     #: the fit's built model and its setup: a later fit of the same twin starts from it
     donor: tuple[TwinSetup, Any] | None = None
+
+
+def _stages(n_fit: int) -> list[int]:
+    """The prefixes of the fitted drives the fit grows through: a third, two thirds, all, where
+    there are at least ``3 * STAGE_MIN_DRIVES`` (else all at once)."""
+    if n_fit < 3 * STAGE_MIN_DRIVES:
+        return [n_fit]
+    return [math.ceil(n_fit / 3), math.ceil(2 * n_fit / 3), n_fit]
 
 
 def _gauge_keys(keys: Sequence[FitKey], setup: TwinSetup) -> list[int]:
@@ -134,11 +152,13 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     first = chain.predict(setup_at(u0), n_all) * start.scale
     nominal_held = _errors(first[n_fit:], drives, held_rows, length) if held_rows.any() else (math.nan, math.nan)
     nominal_fit = _errors(first[:n_fit], drives, fit_rows, length)
-    state: dict[str, Any] = {"u": None, "pred": first[:n_fit], "n": 0}  # (the chain's last prediction: all drives)
+    state: dict[str, Any] = {"u": None, "pred": first[:n_fit], "n": 0, "m": n_fit}
 
     def heights(u: F64) -> F64:
-        if state["u"] is None or not np.array_equal(u, state["u"]):
-            state["pred"] = chain.predict(setup_at(u), n_fit, follow=state["follow"])
+        """The first ``state["m"]`` fitted drives' heights at ``u`` (the stage's prefix)."""
+        m = state["m"]
+        if state["u"] is None or not np.array_equal(u, state["u"]) or len(state["pred"]) != m:
+            state["pred"] = chain.predict(setup_at(u), m, follow=state["follow"])
             state["u"] = u.copy()
         scale = setup_at(u).scale
         return np.asarray(state["pred"] * scale)
@@ -148,7 +168,8 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     f1_start = chain.first_mode(setup_at(u0)) if f1 is not None else math.nan
 
     def residual(u: F64) -> F64:
-        r = ((heights(u) - y) / noise_mm)[ok]
+        m = state["m"]
+        r = ((heights(u) - y[:m]) / noise_mm)[ok[:m]]
         state["n"] += 1
         rms = float(np.sqrt(np.mean((r * noise_mm) ** 2)))
         if f1 is not None:  # the first mode, in units of its own uncertainty
@@ -166,7 +187,7 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
         jac = chain.jacobian(keys) * setup_at(u).scale
         if scale_j is not None:
             jac[:, :, scale_j] = h
-        rows = jac[ok] / noise_mm
+        rows = jac[ok[: state["m"]]] / noise_mm
         if f1 is not None:
             rows = np.vstack([rows, chain.first_mode_gradient(setup_at(u), keys)[None, :] / f1_sigma])
         return np.asarray(rows)
@@ -186,24 +207,31 @@ def fit_twin(start: TwinSetup, keys: Sequence[FitKey], drives: Drives, *, noise_
     # load path; once the path reaches other states than the followed ones, the trials follow the
     # path from then on (each a function of the parameters alone)
     state["rounds"] = []
-    state["follow"] = "parameters"
     u = u0
     branch_moves: list[float] = []
-    while True:
-        budget = max_evaluations - state["n"]
-        u, status = solve(u, budget if state["follow"] == "path" else min(budget, ROUND_EVALUATIONS))
-        cont = heights(u)
-        on_path = chain.predict(setup_at(u), n_all, follow="path") * setup_at(u).scale
-        state["u"] = None  # (the next trial goes on from the path's states)
-        moved = float(np.max(np.abs(on_path[:n_fit] - cont)[ok]))
-        branch_moves.append(moved)
-        if moved > PATH_FRACTION * noise_mm:
-            state["follow"] = "path"
-        converged = status["status"] != 0 and moved <= PATH_FRACTION * noise_mm
-        if converged or max_evaluations - state["n"] < 2:
-            break
+    stages = _stages(n_fit)
+    status: dict[str, Any] = {}
+    for m in stages:
+        # a stage: the first m drives, their states from the load path at the last stage's point
+        state["m"], state["follow"], state["u"] = m, "parameters", None
+        spent = state["n"]
+        if m != stages[0]:
+            chain.predict(setup_at(u), m, follow="path")
+        while True:
+            budget = max_evaluations - (state["n"] - spent)
+            u, status = solve(u, budget if state["follow"] == "path" else min(budget, ROUND_EVALUATIONS))
+            cont = heights(u)
+            on_path = chain.predict(setup_at(u), n_all if m == n_fit else m, follow="path") * setup_at(u).scale
+            state["u"] = None  # (the next trial goes on from the path's states)
+            moved = float(np.max(np.abs(on_path[:m] - cont)[ok[:m]]))
+            branch_moves.append(moved)
+            if moved > PATH_FRACTION * noise_mm:
+                state["follow"] = "path"
+            converged = status["status"] != 0 and moved <= PATH_FRACTION * noise_mm
+            if converged or max_evaluations - (state["n"] - spent) < 2:
+                break
     status.update({"nfev": state["n"], "rounds": state["rounds"], "path_check_max_move_mm": branch_moves,
-                   "trials_followed": state["follow"]})
+                   "trials_followed": state["follow"], "stages": stages})
     values = {k.key: k.from_fit(float(x)) for k, x in zip(keys, u, strict=True)}
 
     # the gauge of E and the beams' factors
