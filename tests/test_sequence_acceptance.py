@@ -55,19 +55,20 @@ def test_closed_mode_reaches_each_frame_s_best_and_plays_near_its_statics(tmp_pa
     ("4x4_droplet_impact.toml", {}),
 ])
 def test_the_lag_compensation_lowers_the_played_error(tmp_path, scenario, sets):
-    """Open mode, with and without ``sequence.compensate_lag``: the played error is lower on
-    average, and its part beyond the static plan's error (the lag) smaller on every frame's worst."""
+    """Open mode, with and without ``sequence.compensate_lag`` (:func:`_lower`)."""
     runs = {flag: _run(scenario, tmp_path / flag, **sets, **{"sequence.compensate_lag": flag})
             for flag in ("false", "true")}
     _lower(runs["true"], runs["false"])
 
 
 def _lower(on: dict, off: dict) -> None:
+    """The compensated run plays lower on average, and its worst excess over the static error
+    (the lag's share; a pre-shaped frame may also play below its static error) is smaller."""
     played = {n: np.array([f["max_abs_error"] for f in s["frames"]]) for n, s in (("on", on), ("off", off))}
-    lag = {n: np.array([f["max_abs_error"] - f["static_max_abs_error"] for f in s["frames"]])
-           for n, s in (("on", on), ("off", off))}
+    excess = {n: np.array([f["max_abs_error"] - f["static_max_abs_error"] for f in s["frames"]])
+              for n, s in (("on", on), ("off", off))}
     assert played["on"].mean() < played["off"].mean()
-    assert np.abs(lag["on"]).max() < np.abs(lag["off"]).max()
+    assert excess["on"].max() < excess["off"].max()
 
 
 def test_the_drip_through_hil_matches_the_twin_and_its_lag_compensation_pays(tmp_path):

@@ -111,7 +111,7 @@ def test_the_modes_predict_the_4x4_s_motion_after_a_step():
     """A step between two random drives of the 4x4 (0.4 mm at the node that moves most): at the
     capture one 30 fps frame later the twin's own integrator is 27% of the step off its static
     shape, the modes' prediction 7%; the validation trusts them."""
-    from metatwin.control.sequences.response import twin_response, validate_response
+    from metatwin.control.sequences.response import fit_response, twin_response
     from metatwin.twin.backend import open_twin
 
     s = get_sample("4x4")
@@ -134,4 +134,4 @@ def test_the_modes_predict_the_4x4_s_motion_after_a_step():
         static_err = float(np.abs(x - final).max()) / step
         print(f"step {step:.3f} mm: static {100 * static_err:.1f}%, modes {100 * model_err:.1f}% of the step")
         assert static_err > 0.2 and model_err < 0.1
-        assert validate_response(twin, resp, v1, v2, 1e3 / FPS).trusted
+        assert fit_response(twin, resp, v1, v2, 1e3 / FPS)[1].trusted

@@ -83,14 +83,21 @@ def plan(model: LinearModel, frame_targets_mm: F64, aimed_targets_mm: F64, lengt
     return Plan(np.asarray(volts), np.asarray(aimed_targets_mm, dtype=float), np.asarray(best))
 
 
+#: closed mode's Broyden stops where the loss is this fraction of the flat shape's (the paper's
+#: 0.005 lets a large frame, a drop filling the 1x8, stop at its first evaluation with 1-2% of L
+#: left at a node: the frame's budget is there to be spent)
+CLOSED_STOP_FRACTION = 1e-4
+
+
 def correct(mp_for: Callable[[F64, int], MeasuredPlant], model: LinearModel, schedule: Plan,
             evaluations_per_frame: int) -> F64:
     """Closed mode: each frame's volts corrected at rest by the Broyden loop against the target
     its volts aim for (``mp_for(target_mm, frame)`` gives the measured plant for it), at most
-    ``evaluations_per_frame`` evaluations a frame, seeded with the model's C and started from
-    the frame's planned volts. Returns the corrected volts (T, P)."""
+    ``evaluations_per_frame`` evaluations a frame (fewer once the loss is CLOSED_STOP_FRACTION of
+    the flat shape's), seeded with the model's C and started from the frame's planned volts.
+    Returns the corrected volts (T, P)."""
     out = []
-    cfg = BroydenConfig(max_evaluations=evaluations_per_frame)
+    cfg = BroydenConfig(max_evaluations=evaluations_per_frame, stop_fraction=CLOSED_STOP_FRACTION)
     for k, (v, aim) in enumerate(zip(schedule.volts, schedule.planned_for_mm, strict=True)):
         res = run_broyden(mp_for(aim, k), model, v, cfg, controller="closed")
         out.append(np.asarray(res.final.applied_v, dtype=float))

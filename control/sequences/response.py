@@ -40,12 +40,12 @@ from numpy.typing import NDArray
 
 from metatwin.core.errors import ConfigError
 
-__all__ = ["TRUST_RATIO", "ModalResponse", "ModalState", "Validation", "twin_response", "validate_response"]
+__all__ = ["TRUST_RATIO", "ModalResponse", "ModalState", "Validation", "fit_response", "scaled", "twin_response"]
 
 F64 = NDArray[np.float64]
 
 #: the modes are trusted when they predict the twin's motion after a step at most this fraction as
-#: far off as the static shape does (:func:`validate_response`)
+#: far off as the static shape does (:func:`fit_response`)
 TRUST_RATIO = 0.8
 #: modes kept per node: some of the lowest modes barely move the nodes (a beam's sideways or
 #: twisting modes), so the node shapes need more modes than nodes to be spanned
@@ -181,39 +181,78 @@ class Validation:
     """How well the modes predict the twin's own motion after a step between two static states
     (``step_mm``: the largest node move): the largest node error (mm) of the modes' prediction
     (``model_error_mm``) and of the static shape (``static_error_mm``) over the captures one and
-    two periods after the switch; ``trusted``: ``model_error_mm <= TRUST_RATIO * static_error_mm``."""
+    two periods after the switch; ``trusted``: ``model_error_mm <= TRUST_RATIO * static_error_mm``;
+    ``omega_scale``/``zeta_scale``: the factors on the modes' frequencies and damping ratios
+    fitted to that motion (:func:`fit_response`)."""
 
     step_mm: float
     model_error_mm: float
     static_error_mm: float
     trusted: bool
+    omega_scale: float = 1.0
+    zeta_scale: float = 1.0
 
     def to_dict(self) -> dict[str, float | bool]:
         return {"step_mm": self.step_mm, "model_error_mm": self.model_error_mm,
-                "static_error_mm": self.static_error_mm, "trusted": self.trusted}
+                "static_error_mm": self.static_error_mm, "trusted": self.trusted,
+                "omega_scale": self.omega_scale, "zeta_scale": self.zeta_scale}
 
 
-def validate_response(twin: Any, resp: ModalResponse, from_v: F64, to_v: F64, period_ms: float,
-                      n_periods: int = 2) -> Validation:
-    """Step the twin (on its clock) from rest under ``from_v`` to ``to_v`` (P,) and compare its
-    node heights every ``period_ms`` (ms) for ``n_periods`` with the modes' prediction (from
-    their static amplitudes at rest, with the twin's own static shapes) and with the static
-    shape. The modes describe the motion of a sample whose stiffness holds over the move: where
-    it does not (the 1x8 beams pass a snap-through region near their 0 V sag, and a 0.1 V step
-    there moves a node by 0.26 mm) they are not trusted. The twin is left in its 0 V state."""
+def scaled(resp: ModalResponse, omega_scale: float, zeta_scale: float) -> ModalResponse:
+    """``resp`` with its frequencies and damping ratios multiplied by these factors."""
+    return ModalResponse(resp.node_shapes_mm, resp.omega_rad_ms * omega_scale, resp.zeta * zeta_scale,
+                         resp.from_shape, resp.hidden_per_v, resp.wall_s)
+
+
+def _predicted(resp: ModalResponse, start: F64, final: F64, from_v: F64, to_v: F64, dt_ms: float,
+               n: int) -> F64:
+    """(n, K) the modes' node heights every ``dt_ms`` after the step, from rest on ``start``."""
+    state = ModalState(resp.static_amplitude(start, from_v), np.zeros(resp.n_modes))
+    out = []
+    for _ in range(n):
+        state = resp.advance(state, final, to_v, dt_ms)
+        out.append(resp.shape_mm(state, final, to_v))
+    return np.asarray(out)
+
+
+def fit_response(twin: Any, resp: ModalResponse, from_v: F64, to_v: F64, period_ms: float, n_periods: int = 2,
+                 samples_per_period: int = 4) -> tuple[ModalResponse, Validation]:
+    """Identify the step response from the twin's own motion: step the twin (on its clock) from
+    rest under ``from_v`` to ``to_v`` (P,), record its node heights ``samples_per_period`` times a
+    period for ``n_periods`` periods, and fit one factor on all the modes' frequencies and one on
+    their damping ratios to that motion (least squares over the samples; the twin's integrator
+    may damp the upper modes more than their Rayleigh ratio, or its stiffness differ along the
+    move). Then compare, at the captures (every period), the fitted modes' prediction with the
+    static shape: the modes are trusted where they are at most TRUST_RATIO as far off. A sample
+    whose stiffness does not hold over the move (the 1x8 beams pass a snap-through region near
+    their 0 V sag) may fail it. The twin is left in its 0 V state."""
+    import scipy.optimize as so
+
     twin.reset()
     twin.apply(np.asarray(from_v, dtype=float))
     start = np.asarray(twin.static_dz_mm(), dtype=float)
     twin.apply_timed(np.asarray(to_v, dtype=float))
     final = np.asarray(twin.static_dz_mm(), dtype=float)
-    state = ModalState(resp.static_amplitude(start, from_v), np.zeros(resp.n_modes))
-    model_err = static_err = 0.0
-    for _ in range(n_periods):
-        twin.advance(period_ms)
-        state = resp.advance(state, final, to_v, period_ms)
-        x = np.asarray(twin.node_dz_mm(), dtype=float)
-        model_err = max(model_err, float(np.abs(x - resp.shape_mm(state, final, to_v)).max()))
-        static_err = max(static_err, float(np.abs(x - final).max()))
+    dt = period_ms / samples_per_period
+    n = n_periods * samples_per_period
+    seen = []
+    for _ in range(n):
+        twin.advance(dt)
+        seen.append(np.asarray(twin.node_dz_mm(), dtype=float))
     twin.reset()
-    return Validation(float(np.abs(final - start).max()), model_err, static_err,
-                      model_err <= TRUST_RATIO * static_err)
+    x = np.asarray(seen)
+
+    def loss(logs: F64) -> float:
+        r = scaled(resp, float(np.exp(logs[0])), float(np.exp(logs[1])))
+        return float(np.sum((_predicted(r, start, final, from_v, to_v, dt, n) - x) ** 2))
+
+    best = so.minimize(loss, np.zeros(2), method="Nelder-Mead",
+                       options={"xatol": 1e-3, "fatol": 1e-12, "maxiter": 200})
+    logs = np.clip(best.x if best.fun < loss(np.zeros(2)) else np.zeros(2), np.log(0.25), np.log(4.0))
+    fitted = scaled(resp, float(np.exp(logs[0])), float(np.exp(logs[1])))
+    captures = np.arange(samples_per_period - 1, n, samples_per_period)
+    pred = _predicted(fitted, start, final, from_v, to_v, dt, n)[captures]
+    model_err = float(np.abs(x[captures] - pred).max())
+    static_err = float(np.abs(x[captures] - final).max())
+    return fitted, Validation(float(np.abs(final - start).max()), model_err, static_err,
+                              model_err <= TRUST_RATIO * static_err, float(np.exp(logs[0])), float(np.exp(logs[1])))

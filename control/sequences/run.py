@@ -19,7 +19,7 @@ from metatwin.control.measurement import Measure
 from metatwin.control.scenario import Scenario
 from metatwin.control.sequences.lag import compensate_lag
 from metatwin.control.sequences.play import correct, lag_ms, plan, play, static_errors
-from metatwin.control.sequences.response import ModalResponse, Validation, twin_response, validate_response
+from metatwin.control.sequences.response import ModalResponse, Validation, fit_response, twin_response
 from metatwin.control.sequences.video import SequenceVideo
 from metatwin.core.backend import Backend, Clocked, Frame
 from metatwin.core.errors import ConfigError
@@ -35,9 +35,9 @@ def _worst(shapes_mm: np.ndarray, targets_mm: np.ndarray, length_mm: float) -> f
 def sequence_response(scn: Scenario, plant: Backend, static_v: np.ndarray, model: LinearModel
                       ) -> tuple[ModalResponse, Validation]:
     """The device's time response for the lag compensation: the modes of the twin behind
-    ``plant`` (the twin, or the twin behind HIL), or, on the rig, of the scenario's twin; and how
-    well they predict that twin's motion over the schedule's largest move between two frames
-    (``static_v`` (T, P): the static plan; ``model`` predicts its shapes)."""
+    ``plant`` (the twin, or the twin behind HIL), or, on the rig, of the scenario's twin, fitted
+    to that twin's own motion over the schedule's largest move between two frames, and how well
+    they predict it (``static_v`` (T, P): the static plan; ``model`` predicts its shapes)."""
     from metatwin.control.plants import open_twin_for, twin_of
 
     twin = twin_of(plant)
@@ -52,7 +52,7 @@ def sequence_response(scn: Scenario, plant: Backend, static_v: np.ndarray, model
         resp = twin_response(twin)
         shapes = static_v @ model.c_mm_per_v.T
         k = int(np.argmax(np.abs(np.diff(shapes, axis=0)).max(axis=1)))
-        return resp, validate_response(twin, resp, static_v[k], static_v[k + 1], 1e3 / scn.sequence.config.fps)
+        return fit_response(twin, resp, static_v[k], static_v[k + 1], 1e3 / scn.sequence.config.fps)
     finally:
         if owned is not None:
             owned.close()
